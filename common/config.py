@@ -1,0 +1,461 @@
+"""Run configuration: frozen dataclasses, TOML files and ``--set section.key=value``.
+
+Every tunable of the simulator and the stations lives here, one dataclass per concern.
+Defaults are in code; a TOML file and repeatable ``--set`` overrides change them. Unknown
+sections or keys are errors, never ignored (STYLE.md section 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.errors import UserError
+
+ROBOTS = ("pantograph", "scara")
+METHODS = ("smo", "smo-dc", "pd", "plike", "cdob")
+REFERENCES = ("five", "circle", "step")
+
+
+def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
+    if not math.isfinite(value):
+        raise UserError(f"{name} must be finite, got {value}")
+    if positive and value <= 0:
+        raise UserError(f"{name} must be > 0, got {value}")
+    if nonneg and value < 0:
+        raise UserError(f"{name} must be >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What to run."""
+
+    # "pantograph" (the paper's experiment) or "scara" (its simulations).
+    robot: str = "pantograph"
+    # Controller name, see common.controllers.METHODS.
+    method: str = "smo"
+    # Operator reference: "five" (paper Fig. 8), "circle" or "step".
+    reference: str = "five"
+    # Seed of every random stream (channel delays, loss, duplication). [-]
+    seed: int = 0
+    # Simulated duration; 0 means "reference length plus its final hold". [s]
+    duration_s: float = 0.0
+    # Control loop rate of both stations. [Hz]
+    rate_hz: float = 1000.0
+
+    def __post_init__(self) -> None:
+        if self.robot not in ROBOTS:
+            raise UserError(f"unknown robot '{self.robot}' (choose from {', '.join(ROBOTS)})")
+        if self.method not in METHODS:
+            raise UserError(f"unknown method '{self.method}' (choose from {', '.join(METHODS)})")
+        if self.reference not in REFERENCES:
+            raise UserError(
+                f"unknown reference '{self.reference}' (choose from {', '.join(REFERENCES)})"
+            )
+        if self.seed < 0:
+            raise UserError(f"seed must be >= 0, got {self.seed}")
+        _finite("run.duration_s", self.duration_s, nonneg=True)
+        _finite("run.rate_hz", self.rate_hz, positive=True)
+        if not 10.0 <= self.rate_hz <= 20000.0:
+            raise UserError(f"run.rate_hz must be within 10..20000 Hz, got {self.rate_hz}")
+
+    @property
+    def dt_s(self) -> float:
+        """Loop period. [s]"""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """How one physical device (master or slave) differs from the base robot parameters."""
+
+    # Multiplies every link mass and inertia of the true robot. [-]
+    inertia_scale: float = 1.0
+    # Point mass carried at the handle / end effector. [kg]
+    payload_kg: float = 0.0
+    # Coulomb friction per actuated joint. [N m]
+    coulomb_nm: tuple[float, float] = (0.0, 0.0)
+    # Multiplies the base viscous friction. [-]
+    viscous_scale: float = 1.0
+    # Initial joint offset from the reference start configuration. [rad]
+    initial_offset_rad: tuple[float, float] = (0.0, 0.0)
+    # Constant external joint disturbance. [N m]
+    disturbance_nm: tuple[float, float] = (0.0, 0.0)
+    # Amplitude of a sinusoidal joint disturbance. [N m]
+    disturbance_sine_nm: tuple[float, float] = (0.0, 0.0)
+    # Frequency of the sinusoidal disturbance. [Hz]
+    disturbance_sine_hz: float = 0.5
+    # Motor torque saturation per joint. [N m]
+    torque_limit_nm: float = 5.0
+
+    def __post_init__(self) -> None:
+        _finite("inertia_scale", self.inertia_scale, positive=True)
+        _finite("payload_kg", self.payload_kg, nonneg=True)
+        _finite("viscous_scale", self.viscous_scale, nonneg=True)
+        _finite("disturbance_sine_hz", self.disturbance_sine_hz, nonneg=True)
+        _finite("torque_limit_nm", self.torque_limit_nm, positive=True)
+        for name in ("coulomb_nm", "initial_offset_rad", "disturbance_nm", "disturbance_sine_nm"):
+            for v in getattr(self, name):
+                _finite(name, v)
+        for v in self.coulomb_nm:
+            _finite("coulomb_nm", v, nonneg=True)
+
+
+@dataclass(frozen=True)
+class NominalConfig:
+    """The model the observers and the controller assume (eq. 4: D_nom, B_nom)."""
+
+    # Multiplies the base link masses and inertias when computing J_nom. [-]
+    inertia_scale: float = 1.0
+    # Payload the observers believe is at the handle. [kg]
+    payload_kg: float = 0.0
+    # Nominal viscous friction b_nom per joint; None (empty) takes the robot's own. [N m s/rad]
+    viscous_nms_per_rad: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        _finite("nominal.inertia_scale", self.inertia_scale, positive=True)
+        _finite("nominal.payload_kg", self.payload_kg, nonneg=True)
+        if len(self.viscous_nms_per_rad) not in (0, 2):
+            raise UserError("nominal.viscous_nms_per_rad needs 2 values (one per joint)")
+        for v in self.viscous_nms_per_rad:
+            _finite("nominal.viscous_nms_per_rad", v, nonneg=True)
+
+
+@dataclass(frozen=True)
+class DobConfig:
+    """Disturbance observer, eq. (10)."""
+
+    # Low-pass cut-off g of G(s) = g/(s+g); the paper's experiment uses 1000. [rad/s]
+    cutoff_rad_s: float = 1000.0
+
+    def __post_init__(self) -> None:
+        _finite("dob.cutoff_rad_s", self.cutoff_rad_s, positive=True)
+
+
+@dataclass(frozen=True)
+class SmoConfig:
+    """Sliding-mode predictor observer, eqs. (15)-(25)."""
+
+    # Slope C of the sliding surface sigma = de/dt + C e, eq. (20). [1/s]
+    slope_c: float = 20.0
+    # Switching gain K of eq. (25), per unit nominal inertia (K = k_per_inertia * J_nom). [rad/s^2]
+    k_per_inertia: float = 2.0
+    # Boundary layer phi of sat(sigma/phi); 0 means the pure signum. [rad/s]
+    boundary_layer: float = 0.05
+    # +1 is the sign that makes V = sigma^2/2 decrease; -1 is eq. (25) as printed (diverges).
+    switching_sign: int = 1
+    # Length of the prediction history used by drift correction (smo-dc). [s]
+    history_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        _finite("smo.slope_c", self.slope_c, positive=True)
+        _finite("smo.k_per_inertia", self.k_per_inertia, nonneg=True)
+        _finite("smo.boundary_layer", self.boundary_layer, nonneg=True)
+        _finite("smo.history_s", self.history_s, positive=True)
+        if self.switching_sign not in (-1, 1):
+            raise UserError(f"smo.switching_sign must be +1 or -1, got {self.switching_sign}")
+
+
+@dataclass(frozen=True)
+class PdConfig:
+    """PD gains shared by smo, smo-dc, pd and cdob (eq. 37), by pole placement on J_nom.
+
+    Kp = J_nom * omega_n^2 and Kd = 2 * zeta * omega_n * J_nom per joint.
+    """
+
+    # Natural frequency of the position loop. [rad/s]
+    omega_n_rad_s: float = 15.0
+    # Damping ratio. [-]
+    zeta: float = 1.0
+
+    def __post_init__(self) -> None:
+        _finite("pd.omega_n_rad_s", self.omega_n_rad_s, positive=True)
+        _finite("pd.zeta", self.zeta, positive=True)
+
+
+@dataclass(frozen=True)
+class PlikeConfig:
+    """Nuno et al. (2009) P-like controller with damping injection."""
+
+    # Damping B = margin * K * (T1_max + T2_max) / 2, i.e. margin times the bound. [-]
+    damping_margin: float = 1.5
+    # Use the DOBs too (the paper's P-like compensates only viscous friction). [-]
+    use_dob: bool = False
+
+    def __post_init__(self) -> None:
+        _finite("plike.damping_margin", self.damping_margin, positive=True)
+
+
+@dataclass(frozen=True)
+class CdobConfig:
+    """Communication disturbance observer (Natori et al. 2004)."""
+
+    # Cut-off of the CDOB low-pass Q_c; the rule is cutoff = dob.cutoff_rad_s / 10. [rad/s]
+    cutoff_rad_s: float = 100.0
+
+    def __post_init__(self) -> None:
+        _finite("cdob.cutoff_rad_s", self.cutoff_rad_s, positive=True)
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """Hand impedance that pulls the master handle along the reference."""
+
+    # Cartesian stiffness of the hand. [N/m]
+    stiffness_n_per_m: float = 400.0
+    # Cartesian damping of the hand. [N s/m]
+    damping_ns_per_m: float = 6.0
+
+    def __post_init__(self) -> None:
+        _finite("operator.stiffness_n_per_m", self.stiffness_n_per_m, nonneg=True)
+        _finite("operator.damping_ns_per_m", self.damping_ns_per_m, nonneg=True)
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Operator reference shape and timing."""
+
+    # Time to draw the shape (five, circle) or the whole step sequence. [s]
+    draw_s: float = 20.0
+    # Still time before the motion starts. [s]
+    lead_s: float = 1.0
+    # Still time after the motion, the master's held position. [s]
+    hold_s: float = 6.0
+    # Scale of the shape relative to its default size. [-]
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        _finite("reference.draw_s", self.draw_s, positive=True)
+        _finite("reference.lead_s", self.lead_s, nonneg=True)
+        _finite("reference.hold_s", self.hold_s, nonneg=True)
+        _finite("reference.scale", self.scale, positive=True)
+
+
+@dataclass(frozen=True)
+class ReceiverConfig:
+    """Receive policy of both stations (see common.core.PlayoutBuffer)."""
+
+    # Delay regulator buffer on top of the minimum observed delay; 0 = newest on arrival. [s]
+    jitter_buffer_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        _finite("receiver.jitter_buffer_s", self.jitter_buffer_s, nonneg=True)
+
+
+@dataclass(frozen=True)
+class SlaveSafetyConfig:
+    """Slave station safety (networked stations)."""
+
+    # No valid command for this long: hold position with damping. [s]
+    watchdog_s: float = 0.2
+    # Commands older than this (by the slave's receive order / stamp) are rejected. [s]
+    max_command_age_s: float = 2.0
+    # Natural frequency of the position hold (pole placement on J_nom, zeta = 1). [rad/s]
+    hold_omega_n_rad_s: float = 15.0
+    # Commands whose |tau|, |q_ref| or gains exceed these are out of range. [N m], [rad]
+    max_command_torque_nm: float = 50.0
+    max_command_angle_rad: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "watchdog_s",
+            "max_command_age_s",
+            "hold_omega_n_rad_s",
+            "max_command_torque_nm",
+            "max_command_angle_rad",
+        ):
+            _finite(f"safety.{name}", getattr(self, name), positive=True)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything one run needs; the resolved instance is recorded in every log."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    master: DeviceConfig = field(default_factory=DeviceConfig)
+    slave: DeviceConfig = field(default_factory=DeviceConfig)
+    nominal: NominalConfig = field(default_factory=NominalConfig)
+    dob: DobConfig = field(default_factory=DobConfig)
+    smo: SmoConfig = field(default_factory=SmoConfig)
+    pd: PdConfig = field(default_factory=PdConfig)
+    plike: PlikeConfig = field(default_factory=PlikeConfig)
+    cdob: CdobConfig = field(default_factory=CdobConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    safety: SlaveSafetyConfig = field(default_factory=SlaveSafetyConfig)
+    receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
+    # Base (true) robot parameters, one table per robot; filled by common.robots defaults.
+    pantograph: Any = None
+    scara: Any = None
+
+    def __post_init__(self) -> None:
+        from common.robots import PantographParams, ScaraParams  # noqa: PLC0415
+
+        if self.pantograph is None:
+            object.__setattr__(self, "pantograph", PantographParams())
+        if self.scara is None:
+            object.__setattr__(self, "scara", ScaraParams())
+
+    @property
+    def robot_params(self) -> Any:
+        """Base parameters of the selected robot."""
+        return self.pantograph if self.run.robot == "pantograph" else self.scara
+
+
+# ---------------------------------------------------------------- parsing
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _coerce(path: str, text_or_value: Any, annotation: Any, current: Any) -> Any:
+    """Convert a TOML value or a ``--set`` string to the field's type."""
+    if annotation is Any and current is not None and dataclasses.is_dataclass(current):
+        annotation = type(current)
+    origin = typing.get_origin(annotation)
+    v = text_or_value
+    try:
+        if annotation is bool:
+            if isinstance(v, bool):
+                return v
+            if isinstance(v, str) and v.lower() in ("true", "1", "yes", "on"):
+                return True
+            if isinstance(v, str) and v.lower() in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if annotation is int:
+            if isinstance(v, bool):
+                raise ValueError
+            if isinstance(v, float) and v.is_integer():
+                return int(v)
+            return int(v)
+        if annotation is float:
+            if isinstance(v, bool):
+                raise ValueError
+            return float(v)
+        if annotation is str:
+            if not isinstance(v, str):
+                raise ValueError
+            return v
+        if origin is tuple or annotation is tuple:
+            if isinstance(v, str):
+                items = [s for s in v.replace("(", "").replace(")", "").split(",") if s.strip()]
+            elif isinstance(v, list | tuple):
+                items = list(v)
+            else:
+                items = [v]
+            out = tuple(float(x) for x in items)
+            args = typing.get_args(annotation)
+            if args and args[-1] is not Ellipsis and len(out) != len(args):
+                raise UserError(f"{path} needs {len(args)} comma-separated values, got {len(out)}")
+            return out
+        if isinstance(origin, type) and issubclass(origin, types.UnionType):
+            return v
+    except UserError:
+        raise
+    except (TypeError, ValueError):
+        raise UserError(f"bad value for {path}: {v!r}") from None
+    raise UserError(f"{path} cannot be set from a plain value")
+
+
+def _apply(obj: Any, path: str, parts: list[str], value: Any) -> Any:
+    """Return a copy of dataclass ``obj`` with the field at ``parts`` replaced."""
+    if not dataclasses.is_dataclass(obj):
+        raise UserError(f"unknown setting '{path}'")
+    types_ = _field_types(type(obj))
+    name = parts[0]
+    if name not in types_:
+        known = ", ".join(types_)
+        raise UserError(f"unknown setting '{path}' ('{name}' is not one of: {known})")
+    current = getattr(obj, name)
+    if len(parts) == 1:
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise UserError(f"'{path}' is a section; set one of its keys")
+            new = current
+            for key, sub in value.items():
+                new = _apply(new, f"{path}.{key}", [key], sub)
+        else:
+            new = _coerce(path, value, types_[name], current)
+    else:
+        new = _apply(current, path, parts[1:], value)
+    try:
+        return dataclasses.replace(obj, **{name: new})
+    except TypeError as exc:
+        raise UserError(f"bad value for {path}: {exc}") from None
+
+
+def apply_table(config: Config, table: dict[str, Any], source: str = "config") -> Config:
+    """Apply a nested TOML table to ``config``; unknown keys raise ``UserError``."""
+    for section, value in table.items():
+        config = _apply(config, section, [section], value)
+    return config
+
+
+def load_config_file(path: str | Path, config: Config | None = None) -> Config:
+    """Read a TOML configuration file on top of ``config`` (or the defaults)."""
+    config = config or Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"cannot read config file {p}: {exc.strerror}") from None
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{p}: invalid TOML: {exc}") from None
+    return apply_table(config, table, str(p))
+
+
+def apply_set(config: Config, assignment: str) -> Config:
+    """Apply one ``section.key=value`` override."""
+    if "=" not in assignment:
+        raise UserError(f"--set expects section.key=value, got '{assignment}'")
+    key, _, value = assignment.partition("=")
+    key = key.strip()
+    parts = [p for p in key.split(".") if p]
+    if len(parts) < 2:
+        raise UserError(f"--set expects section.key=value, got '{assignment}'")
+    return _apply(config, key, parts, value.strip())
+
+
+def resolve(
+    config_file: str | None = None, sets: list[str] | None = None, **run_overrides: Any
+) -> Config:
+    """Defaults, then the file, then ``--set`` overrides, then explicit run flags."""
+    config = load_config_file(config_file) if config_file else Config()
+    for assignment in sets or []:
+        config = apply_set(config, assignment)
+    run_changes = {k: v for k, v in run_overrides.items() if v is not None}
+    if run_changes:
+        try:
+            config = dataclasses.replace(config, run=dataclasses.replace(config.run, **run_changes))
+        except TypeError as exc:
+            raise UserError(str(exc)) from None
+    return config
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """Plain nested dict (tuples as lists) for JSON and MCAP metadata."""
+
+    def conv(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple | list):
+            return [conv(x) for x in v]
+        return v
+
+    return conv(config)
+
+
+def from_dict(table: dict[str, Any]) -> Config:
+    """Inverse of :func:`to_dict` (used to re-run a recorded configuration)."""
+    return apply_table(Config(), table)

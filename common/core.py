@@ -1,0 +1,441 @@
+r"""Master and slave station cores: one loop period each, the same code in every runner.
+
+The deterministic simulator (:mod:`common.sim`) and the networked stations
+(:mod:`master_station`, :mod:`slave_station`) call exactly these functions; only the clock
+and the transport differ.
+
+Master period (paper Fig. 3): newest delayed feedback -> controller (SMO prediction and PD,
+eq. 37, or another method) -> master DOB (eq. 10) -> command ``u(t)`` with seq ``k``.
+
+Slave period: newest valid command (rejections counted) -> generic slave law
+``tau_ref = tau + kp (q_ref - q) + kd (dq_ref - dq)`` -> slave DOB (Lemma 1) ->
+torque limit -> feedback with the echo of the applied command's seq. A watchdog holds the
+position (PD on the last position, DOB on) when no valid command arrived for
+``watchdog_s``, and resumes when commands come back.
+
+The master device is operated through a handle force sensor: the master DOB is given the
+*measured* operator torque ``J^T F_h`` as part of its input torque, so it estimates and
+cancels only the device's own dynamics and the operator drives the nominal linear device.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from typing import Any, NamedTuple
+
+from common.controllers import (
+    FLAG_SLAVE_DOB,
+    ControlInput,
+    Controller,
+    ControllerState,
+    ControlOutput,
+    Gains,
+)
+from common.dob import DobParams, DobState, dob_init, dob_step
+from common.messages import FEEDBACK_FLAG_TORQUE_LIMITED, FEEDBACK_FLAG_WATCHDOG_HOLD, NO_SEQ
+
+Pair = tuple[float, float]
+ZERO: Pair = (0.0, 0.0)
+# Velocity references beyond this are out of range. [rad/s]
+MAX_COMMAND_SPEED_RAD_S = 100.0
+
+
+def _clip(v: float, limit: float) -> float:
+    return limit if v > limit else (-limit if v < -limit else v)
+
+
+# ------------------------------------------------------------------------- delay regulator
+
+
+class PlayoutBuffer:
+    """Receiver-side delay regulator (jitter buffer), the receive policy of both stations.
+
+    The paper's analysis assumes constant delays T1, T2 (section IV). A time-varying delay
+    time-warps the received streams: applying "the newest command on arrival" skips and
+    repeats commands, so the slave integrates a different torque history than the master's
+    predictor assumed, and the open-loop prediction drifts. The regulator releases message
+    ``seq`` at the local time ``base + seq * period + jitter_buffer``: each message is applied
+    once, in order, after a constant delay, whenever it arrives within the buffer. ``base``
+    (clock offset plus the delay of the anchoring message; no clock sync needed) is set by
+    the first arrival and re-anchored only when the delays change by more than the buffer:
+    a message later than its release time re-anchors on itself (it is released at once), and
+    one earlier than ``base - jitter_buffer`` does too (the network got faster). Between
+    re-anchors the delay is constant. ``jitter_buffer_ns = 0`` releases every message on
+    arrival, i.e. "keep the newest on arrival". The newest due message wins.
+
+    A small mutable object like :class:`common.channel.DelayLine`, owned by the caller.
+    """
+
+    def __init__(self, period_ns: int, jitter_buffer_ns: int) -> None:
+        self.period_ns = int(period_ns)
+        self.jitter_buffer_ns = int(jitter_buffer_ns)
+        self.base_ns: int | None = None
+        self.late = 0  # messages that arrived after their release time
+        self.reanchors = 0  # timeline changes after the first arrival
+        self._heap: list[tuple[int, int, Any]] = []
+
+    def reset(self) -> None:
+        """Forget the timeline (a new sender epoch)."""
+        self.base_ns = None
+        self._heap.clear()
+
+    def release_ns(self, seq: int) -> int:
+        """Scheduled local release time of ``seq`` (requires one arrival). [ns]"""
+        return self.base_ns + seq * self.period_ns + self.jitter_buffer_ns
+
+    def push(self, seq: int, item: Any, t_arrival_ns: int) -> None:
+        """Hold ``item`` (sequence number ``seq``) that arrived at ``t_arrival_ns``."""
+        offset = t_arrival_ns - seq * self.period_ns
+        if self.base_ns is None:
+            self.base_ns = offset
+        elif offset > self.base_ns + self.jitter_buffer_ns:
+            self.late += 1
+            self.reanchors += 1
+            self.base_ns = offset - self.jitter_buffer_ns
+        elif offset < self.base_ns - self.jitter_buffer_ns:
+            self.reanchors += 1
+            self.base_ns = offset
+        heapq.heappush(self._heap, (seq, len(self._heap), item))
+
+    def pop_due(self, t_ns: int) -> Any | None:
+        """The newest item due at ``t_ns`` (older due items are dropped), or None."""
+        heap = self._heap
+        out = None
+        while heap and self.release_ns(heap[0][0]) <= t_ns:
+            out = heapq.heappop(heap)[2]
+        return out
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+
+# ------------------------------------------------------------------------------- master
+
+
+class MasterParams(NamedTuple):
+    """Constants of the master station."""
+
+    controller: Controller
+    dob: DobParams
+    torque_limit_nm: float
+
+
+class MasterCoreState(NamedTuple):
+    """State of the master station between periods."""
+
+    k: int  # next command seq
+    ctrl: ControllerState
+    dob: DobState
+    tau_total_prev: Pair  # motor + sensed operator torque during the last period [N m]
+    fb_seq: int  # seq of the newest feedback accepted (-1: none)
+    fb_epoch: int
+    p_d: Pair  # newest delayed slave position [rad]
+    w_d: Pair  # newest delayed slave velocity [rad/s]
+    fb_cmd_seq: int  # echo carried by that feedback
+    rejected: int  # feedback messages rejected (stale or non-finite)
+
+
+class MasterOutput(NamedTuple):
+    """Result of one master period."""
+
+    control: ControlOutput
+    tau_motor: Pair  # torque of the master's motors [N m]
+    tau_dis_hat: Pair  # master DOB estimate [N m]
+
+
+def master_init(params: MasterParams, q0: Pair, dq0: Pair = ZERO) -> MasterCoreState:
+    """Master state at rest on ``q0``; the slave is assumed to start there too."""
+    q0 = (float(q0[0]), float(q0[1]))
+    return MasterCoreState(
+        k=0,
+        ctrl=params.controller.init(q0),
+        dob=dob_init(params.dob, dq0),
+        tau_total_prev=ZERO,
+        fb_seq=NO_SEQ,
+        fb_epoch=0,
+        p_d=q0,
+        w_d=ZERO,
+        fb_cmd_seq=NO_SEQ,
+        rejected=0,
+    )
+
+
+def master_receive(
+    state: MasterCoreState,
+    epoch: int,
+    seq: int,
+    cmd_seq: int,
+    q: Pair,
+    dq: Pair,
+) -> tuple[MasterCoreState, bool]:
+    """Keep the newest valid feedback by sequence number.
+
+    A feedback from a new slave epoch (restarted slave) replaces the old stream.
+
+    Returns:
+        The new state and whether the feedback was accepted.
+    """
+    if not (
+        math.isfinite(q[0])
+        and math.isfinite(q[1])
+        and math.isfinite(dq[0])
+        and math.isfinite(dq[1])
+    ):
+        return state._replace(rejected=state.rejected + 1), False
+    if epoch == state.fb_epoch and seq <= state.fb_seq:
+        return state._replace(rejected=state.rejected + 1), False
+    return (
+        state._replace(
+            fb_seq=seq,
+            fb_epoch=epoch,
+            p_d=(float(q[0]), float(q[1])),
+            w_d=(float(dq[0]), float(dq[1])),
+            fb_cmd_seq=cmd_seq,
+        ),
+        True,
+    )
+
+
+def master_step(
+    params: MasterParams,
+    state: MasterCoreState,
+    q_m: Pair,
+    dq_m: Pair,
+    tau_hand: Pair,
+) -> tuple[MasterCoreState, MasterOutput]:
+    """One master period.
+
+    Args:
+        params: constants.
+        state: state after the feedback of this period was received.
+        q_m: master joint position. [rad]
+        dq_m: master joint velocity. [rad/s]
+        tau_hand: measured operator torque on the master joints, J^T F_h. [N m]
+
+    Returns:
+        The new state (``k`` incremented) and the command, motor torque and DOB estimate.
+        The command's seq is ``state.k``.
+    """
+    ctrl = params.controller
+    inp = ControlInput(state.k, q_m, dq_m, state.p_d, state.w_d, state.fb_cmd_seq, state.fb_seq)
+    ctrl_state, out = ctrl.step(state.ctrl, inp)
+    dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_total_prev, dq_m)
+    lim = params.torque_limit_nm
+    if ctrl.uses_master_dob:
+        tau_motor = (
+            _clip(out.tau_master[0] + tau_hat[0], lim),
+            _clip(out.tau_master[1] + tau_hat[1], lim),
+        )
+    else:
+        tau_motor = (_clip(out.tau_master[0], lim), _clip(out.tau_master[1], lim))
+    new = state._replace(
+        k=state.k + 1,
+        ctrl=ctrl_state,
+        dob=dob_state,
+        tau_total_prev=(tau_motor[0] + tau_hand[0], tau_motor[1] + tau_hand[1]),
+    )
+    return new, MasterOutput(out, tau_motor, tau_hat)
+
+
+# -------------------------------------------------------------------------------- slave
+
+
+class SlaveParams(NamedTuple):
+    """Constants of the slave station."""
+
+    dob: DobParams
+    hold_gains: Gains  # PD used by the watchdog hold
+    torque_limit_nm: float
+    watchdog_ns: int
+    max_command_age_ns: int
+    max_command_torque_nm: float
+    max_command_angle_rad: float
+
+
+class AppliedCommand(NamedTuple):
+    """The fields of a command the slave law uses (a subset of ``messages.Command``)."""
+
+    epoch: int
+    seq: int
+    stamp_ns: int
+    tau: Pair
+    q_ref: Pair
+    dq_ref: Pair
+    kp: Pair
+    kd: Pair
+    flags: int
+
+
+class SlaveCoreState(NamedTuple):
+    """State of the slave station between periods."""
+
+    k: int  # next feedback seq
+    dob: DobState
+    tau_prev: Pair  # motor torque applied during the last period [N m]
+    cmd: AppliedCommand | None  # newest valid command
+    cmd_received_ns: int  # local time it was received [ns]
+    holding: bool
+    q_hold: Pair  # position held by the watchdog [rad]
+    rejected: int  # total rejected commands
+    reject_reasons: tuple[tuple[str, int], ...]  # (reason, count), first-seen order
+
+
+def slave_init(params: SlaveParams, q0: Pair, dq0: Pair = ZERO) -> SlaveCoreState:
+    """Slave state holding ``q0`` until the first valid command."""
+    q0 = (float(q0[0]), float(q0[1]))
+    return SlaveCoreState(
+        k=0,
+        dob=dob_init(params.dob, dq0),
+        tau_prev=ZERO,
+        cmd=None,
+        cmd_received_ns=0,
+        holding=True,
+        q_hold=q0,
+        rejected=0,
+        reject_reasons=(),
+    )
+
+
+def _count(reasons: tuple[tuple[str, int], ...], reason: str) -> tuple[tuple[str, int], ...]:
+    out = list(reasons)
+    for i, (r, n) in enumerate(out):
+        if r == reason:
+            out[i] = (r, n + 1)
+            return tuple(out)
+    return (*out, (reason, 1))
+
+
+def check_command(
+    params: SlaveParams, state: SlaveCoreState, cmd: AppliedCommand, t_ns: int
+) -> str:
+    """Why ``cmd`` must be rejected at local time ``t_ns``, or '' if it is valid.
+
+    Reasons: ``non-finite``, ``out-of-range``, ``not-newer`` (seq not above the newest
+    applied of the same master epoch), ``foreign-epoch`` (another master while the current
+    one is alive), ``too-old`` (older than ``max_command_age``), ``from-future``.
+    """
+    values = (*cmd.tau, *cmd.q_ref, *cmd.dq_ref, *cmd.kp, *cmd.kd)
+    for v in values:
+        if not math.isfinite(v):
+            return "non-finite"
+    tl, al = params.max_command_torque_nm, params.max_command_angle_rad
+    for v in cmd.tau:
+        if abs(v) > tl:
+            return "out-of-range"
+    for v in cmd.q_ref:
+        if abs(v) > al:
+            return "out-of-range"
+    for v in cmd.dq_ref:
+        if abs(v) > MAX_COMMAND_SPEED_RAD_S:
+            return "out-of-range"
+    for v in (*cmd.kp, *cmd.kd):
+        if v < 0.0 or v > 1e4:
+            return "out-of-range"
+    current = state.cmd
+    if current is not None:
+        if cmd.epoch == current.epoch:
+            if cmd.seq <= current.seq:
+                return "not-newer"
+        elif not state.holding:
+            return "foreign-epoch"
+    age_ns = t_ns - cmd.stamp_ns
+    if age_ns > params.max_command_age_ns:
+        return "too-old"
+    if age_ns < -params.max_command_age_ns:
+        return "from-future"
+    return ""
+
+
+def slave_receive(
+    params: SlaveParams, state: SlaveCoreState, cmd: AppliedCommand, t_ns: int
+) -> tuple[SlaveCoreState, str]:
+    """Validate an arriving command; count it if rejected (it is not applied yet).
+
+    Args:
+        params: constants.
+        state: current state.
+        cmd: the decoded command.
+        t_ns: local receive time on the clock the command stamps are compared with. [ns]
+
+    Returns:
+        The new state and '' if valid (hand it to the delay regulator, then
+        :func:`slave_apply`), else the rejection reason.
+    """
+    reason = check_command(params, state, cmd, t_ns)
+    if reason:
+        return (
+            state._replace(
+                rejected=state.rejected + 1,
+                reject_reasons=_count(state.reject_reasons, reason),
+            ),
+            reason,
+        )
+    return state, ""
+
+
+def slave_apply(state: SlaveCoreState, cmd: AppliedCommand, t_ns: int) -> SlaveCoreState:
+    """Make ``cmd`` (released by the delay regulator at ``t_ns``) the applied command.
+
+    Ignored if it is not newer than the applied one of the same epoch.
+    """
+    cur = state.cmd
+    if cur is not None and cmd.epoch == cur.epoch and cmd.seq <= cur.seq:
+        return state
+    return state._replace(cmd=cmd, cmd_received_ns=t_ns)
+
+
+class SlaveOutput(NamedTuple):
+    """Result of one slave period."""
+
+    tau: Pair  # motor torque to apply [N m]
+    tau_dis_hat: Pair  # DOB estimate [N m]
+    cmd_seq: int  # seq of the command applied (-1 when holding)
+    cmd_stamp_ns: int
+    cmd_epoch: int
+    flags: int  # FEEDBACK_FLAG_*
+
+
+def slave_step(
+    params: SlaveParams, state: SlaveCoreState, t_ns: int, q: Pair, dq: Pair
+) -> tuple[SlaveCoreState, SlaveOutput]:
+    """One slave period at local time ``t_ns`` with the measured joint state.
+
+    Returns:
+        The new state (``k`` incremented) and the torque with the feedback's echo fields.
+    """
+    dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_prev, dq)
+    cmd = state.cmd
+    fresh = cmd is not None and t_ns - state.cmd_received_ns <= params.watchdog_ns
+    holding = state.holding
+    q_hold = state.q_hold
+    if fresh and holding:
+        holding = False
+    elif not fresh and not holding:
+        holding = True
+        q_hold = (float(q[0]), float(q[1]))
+    flags = 0
+    if holding:
+        kp, kd = params.hold_gains
+        tau_ref = (
+            kp[0] * (q_hold[0] - q[0]) - kd[0] * dq[0],
+            kp[1] * (q_hold[1] - q[1]) - kd[1] * dq[1],
+        )
+        use_dob = True
+        flags |= FEEDBACK_FLAG_WATCHDOG_HOLD
+        echo = (NO_SEQ, 0, 0)
+    else:
+        tau_ref = (
+            cmd.tau[0] + cmd.kp[0] * (cmd.q_ref[0] - q[0]) + cmd.kd[0] * (cmd.dq_ref[0] - dq[0]),
+            cmd.tau[1] + cmd.kp[1] * (cmd.q_ref[1] - q[1]) + cmd.kd[1] * (cmd.dq_ref[1] - dq[1]),
+        )
+        use_dob = bool(cmd.flags & FLAG_SLAVE_DOB)
+        echo = (cmd.seq, cmd.stamp_ns, cmd.epoch)
+    if use_dob:
+        tau_ref = (tau_ref[0] + tau_hat[0], tau_ref[1] + tau_hat[1])
+    lim = params.torque_limit_nm
+    tau = (_clip(tau_ref[0], lim), _clip(tau_ref[1], lim))
+    if tau != tau_ref:
+        flags |= FEEDBACK_FLAG_TORQUE_LIMITED
+    new = state._replace(k=state.k + 1, dob=dob_state, tau_prev=tau, holding=holding, q_hold=q_hold)
+    return new, SlaveOutput(tau, tau_hat, echo[0], echo[1], echo[2], flags)

@@ -1,0 +1,550 @@
+"""Wire and log format of teleop messages: CDR (XCDR1, little endian) with ``ros2msg`` schemas.
+
+The bytes a station publishes over Zenoh are the bytes the recorder stores in MCAP
+(message encoding ``cdr``, schema encoding ``ros2msg``), so Foxglove decodes and plots
+them without a plugin.
+
+Layout of every payload: the 4-byte encapsulation header ``00 01 00 00`` (CDR_LE, no
+options), then the fields in declaration order. Every field is 8 bytes wide (``int64``,
+``uint64``, ``float64``, fixed ``float64[2]``; fixed arrays carry no length prefix), so
+XCDR1 alignment never inserts padding and one precompiled :class:`struct.Struct` packs a
+whole message.
+
+Declaring a message type: a frozen dataclass whose fields are annotated with the wire
+aliases :data:`Int64`, :data:`UInt64`, :data:`Float64`, :data:`Vec2`, decorated with
+:func:`message`. The decorator derives the field table ``[(name, ros2 type)]``, the
+``struct.Struct``, the ``ros2msg`` schema text and generated ``encode``/``decode``
+functions, stored in ``cls.SPEC`` (a :class:`MessageSpec`). Add the class to
+:data:`MESSAGE_TYPES` and, if it travels on a topic, to :func:`topics`.
+
+Arrays are stored as tuples of Python floats (``tuple[float, float]``): tuples keep the
+dataclass hashable and comparable, and :meth:`decode` produces them for free from
+``struct.unpack``. ``encode`` accepts any length-2 sequence of floats, including a
+numpy array of shape (2,), so a station may pass ``q`` directly; ``tuple(q)`` or
+``q.tolist()`` (about 0.2 µs) gives a value that compares equal after a round trip. Use
+``numpy.asarray(msg.q_rad)`` to get an array back.
+
+Decoding is strict about form and silent about meaning: a wrong Python type, a wrong
+length or a wrong header raises :class:`MessageError`; NaN, infinities and odd
+sequence numbers are decoded as they are and judged by the receiver. Every current
+type has a distinct size, so bytes of one type handed to another type's ``decode`` are
+rejected by their length.
+
+Cost (2-vCPU VM, CPython 3.11; ``benchmarks/bench_messages.py``): encode 0.4-0.7 µs,
+decode 0.8-1.4 µs per message (Command 0.4 / 0.9 µs, MasterState 0.7 / 1.4 µs). A
+numpy array in an array field adds ≈ 0.35 µs to encode. Decoding bypasses the
+dataclass ``__init__`` (frozen dataclasses pay ``object.__setattr__`` per field) and
+fills the instance ``__dict__`` directly; constructing a message in Python costs
+1.4-2.3 µs.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, is_dataclass
+from types import MappingProxyType
+from typing import Annotated, Any, ClassVar, TypeVar, get_args, get_origin, get_type_hints
+
+from common.errors import UserError
+
+__all__ = [
+    "CDR_LE_HEADER",
+    "COMMAND_FLAG_SLAVE_DOB",
+    "DIRECTION_M2S",
+    "DIRECTION_S2M",
+    "FEEDBACK_FLAG_TORQUE_LIMITED",
+    "FEEDBACK_FLAG_WATCHDOG_HOLD",
+    "MESSAGE_ENCODING",
+    "MESSAGE_TYPES",
+    "NO_SEQ",
+    "SCHEMA_ENCODING",
+    "Command",
+    "Feedback",
+    "Float64",
+    "Int64",
+    "MasterState",
+    "Message",
+    "MessageError",
+    "MessageSpec",
+    "RelayRecord",
+    "SlaveState",
+    "TopicKeys",
+    "UInt64",
+    "Vec2",
+    "by_schema_name",
+    "decode",
+    "encode",
+    "keys",
+    "topics",
+    "validate_pair",
+]
+
+#: Encapsulation header of XCDR1 little endian (``CDR_LE``) with zero options.
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+#: MCAP message encoding of every message type here.
+MESSAGE_ENCODING = "cdr"
+#: MCAP schema encoding of every message type here.
+SCHEMA_ENCODING = "ros2msg"
+#: Package part of the schema names (``teleop_msgs/msg/Command``).
+SCHEMA_PACKAGE = "teleop_msgs"
+
+# Wire aliases: the Python type for type checkers, the ROS 2 type for the schema.
+Int64 = Annotated[int, "int64"]
+UInt64 = Annotated[int, "uint64"]
+Float64 = Annotated[float, "float64"]
+Vec2 = Annotated[tuple[float, float], "float64[2]"]
+
+# ROS 2 type -> (struct codes, Python type of the value after decoding).
+_WIRE_TYPES: Mapping[str, tuple[str, type]] = MappingProxyType(
+    {
+        "int64": ("q", int),
+        "uint64": ("Q", int),
+        "float64": ("d", float),
+        "float64[2]": ("2d", tuple),
+    }
+)
+
+#: ``Command.flags`` bit 0: the slave runs its disturbance observer.
+COMMAND_FLAG_SLAVE_DOB = 1 << 0
+#: ``Feedback.flags`` bit 0: the slave's watchdog holds (commands too old).
+FEEDBACK_FLAG_WATCHDOG_HOLD = 1 << 0
+#: ``Feedback.flags`` bit 1: the applied torque was clipped to the limit.
+FEEDBACK_FLAG_TORQUE_LIMITED = 1 << 1
+#: ``RelayRecord.direction`` values.
+DIRECTION_M2S = 0
+DIRECTION_S2M = 1
+#: Sequence number meaning "none yet" in signed ``*_seq`` echo fields.
+NO_SEQ = -1
+
+
+class MessageError(ValueError):
+    """Bytes that are not a valid encoding of a message type (one-line reason)."""
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """Everything derived from one message declaration.
+
+    Attributes:
+        cls: The message dataclass.
+        schema_name: ROS 2 type name, e.g. ``teleop_msgs/msg/Command``.
+        fields: Field table ``((name, ros2 type), ...)`` in wire order.
+        wire_struct: Precompiled ``struct.Struct`` of header plus fields.
+        size: Encoded size [bytes], header included.
+        schema_text: ``ros2msg`` schema (one ``type name`` line per field).
+        encode: ``encode(msg) -> bytes``.
+        decode: ``decode(data) -> msg``.
+    """
+
+    cls: type
+    schema_name: str
+    fields: tuple[tuple[str, str], ...]
+    wire_struct: struct.Struct
+    size: int
+    schema_text: str
+    encode: Callable[[Any], bytes]
+    decode: Callable[[Any], Any]
+
+    @property
+    def schema_data(self) -> bytes:
+        """Schema text as UTF-8, as stored in the MCAP Schema record."""
+        return self.schema_text.encode()
+
+
+M = TypeVar("M", bound="Message")
+
+
+class Message:
+    """Base of all message types; :func:`message` replaces both methods by generated ones."""
+
+    SPEC: ClassVar[MessageSpec]
+
+    def encode(self) -> bytes:
+        """Encode to CDR bytes (header included).
+
+        Raises:
+            MessageError: A field has the wrong type, range or array length.
+        """
+        raise TypeError(f"{type(self).__name__} is not declared with @message")
+
+    @classmethod
+    def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
+        """Decode CDR bytes produced by :meth:`encode`.
+
+        Raises:
+            MessageError: Wrong Python type, length or encapsulation header.
+        """
+        raise TypeError(f"{cls.__name__} is not declared with @message")
+
+
+def _field_table(cls: type) -> tuple[tuple[str, str], ...]:
+    hints = get_type_hints(cls, include_extras=True)
+    table = []
+    for f in fields(cls):
+        hint = hints[f.name]
+        args = get_args(hint) if get_origin(hint) is Annotated else ()
+        ros2 = args[1] if len(args) == 2 else None
+        if ros2 not in _WIRE_TYPES:
+            raise TypeError(
+                f"{cls.__name__}.{f.name}: annotate with Int64, UInt64, Float64 or Vec2"
+            )
+        table.append((f.name, ros2))
+    return tuple(table)
+
+
+def _compile(
+    cls: type, table: tuple[tuple[str, str], ...], st: struct.Struct
+) -> tuple[Callable[[Any], bytes], Callable[[Any], Any]]:
+    """Generate straight-line encode/decode functions (as dataclasses does for ``__init__``)."""
+    unpack_lines, pack_args, dict_items = [], [], []
+    for i, (name, ros2) in enumerate(table):
+        if ros2 == "float64[2]":
+            a, b = f"v{i}a", f"v{i}b"
+            unpack_lines.append(f"    {a}, {b} = m.{name}")
+            pack_args += [a, b]
+            dict_items.append(f"{name!r}: ({a}, {b})")
+        else:
+            pack_args.append(f"m.{name}")
+            dict_items.append(f"{name!r}: v{i}")
+    wire_vars = []
+    for i, (_, ros2) in enumerate(table):
+        wire_vars += [f"v{i}a", f"v{i}b"] if ros2 == "float64[2]" else [f"v{i}"]
+    name = cls.__name__
+    src = "\n".join(
+        [
+            "def encode(m):",
+            "    try:",
+            *["    " + line for line in unpack_lines],
+            f"        return _pack(_HEADER, {', '.join(pack_args)})",
+            "    except (struct.error, TypeError, ValueError, AttributeError) as e:",
+            f"        raise MessageError(f'{name}: cannot encode: {{e}}') from None",
+            "",
+            "def decode(data):",
+            "    try:",
+            f"        h, {', '.join(wire_vars)} = _unpack(data)",
+            "    except (struct.error, TypeError) as e:",
+            "        raise MessageError(_why(data, e)) from None",
+            "    if h != _HEADER:",
+            f"        raise MessageError(f'{name}: bad CDR header {{bytes(h).hex()}}, "
+            f"expected {CDR_LE_HEADER.hex()}')",
+            "    o = _new(_cls)",
+            f"    _setattr(o, '__dict__', {{{', '.join(dict_items)}}})",
+            "    return o",
+        ]
+    )
+
+    def why(data: Any, err: Exception) -> str:
+        if not isinstance(data, bytes | bytearray | memoryview):
+            return f"{name}: expected bytes, got {type(data).__name__}"
+        n = memoryview(data).nbytes
+        if n != st.size:
+            return f"{name}: expected {st.size} bytes, got {n}"
+        return f"{name}: cannot decode: {err}"
+
+    namespace: dict[str, Any] = {
+        "struct": struct,
+        "MessageError": MessageError,
+        "_pack": st.pack,
+        "_unpack": st.unpack,
+        "_HEADER": CDR_LE_HEADER,
+        "_new": object.__new__,
+        "_setattr": object.__setattr__,
+        "_cls": cls,
+        "_why": why,
+    }
+    exec(compile(src, f"<teleop message {name}>", "exec"), namespace)  # noqa: S102
+    return namespace["encode"], namespace["decode"]
+
+
+def message(name: str) -> Callable[[type[M]], type[M]]:
+    """Class decorator turning a frozen dataclass into a wire message type.
+
+    Args:
+        name: Message name without package, e.g. ``"Command"`` for
+            ``teleop_msgs/msg/Command``.
+
+    Returns:
+        The decorator; it sets ``cls.SPEC``, ``cls.encode`` and ``cls.decode``.
+    """
+
+    def wrap(cls: type[M]) -> type[M]:
+        params = getattr(cls, "__dataclass_params__", None)
+        if not is_dataclass(cls) or params is None or not params.frozen:
+            raise TypeError(f"{cls.__name__}: @message needs a frozen dataclass")
+        if hasattr(cls, "__slots__") and "__dict__" not in cls.__slots__:
+            raise TypeError(f"{cls.__name__}: @message needs a dataclass without slots")
+        table = _field_table(cls)
+        st = struct.Struct("<4s" + "".join(_WIRE_TYPES[t][0] for _, t in table))
+        assert st.size == len(CDR_LE_HEADER) + 8 * sum(  # noqa: S101
+            2 if t == "float64[2]" else 1 for _, t in table
+        ), "padding would break XCDR1 alignment"
+        encode_fn, decode_fn = _compile(cls, table, st)
+        cls.SPEC = MessageSpec(
+            cls=cls,
+            schema_name=f"{SCHEMA_PACKAGE}/msg/{name}",
+            fields=table,
+            wire_struct=st,
+            size=st.size,
+            schema_text="".join(f"{t} {n}\n" for n, t in table),
+            encode=encode_fn,
+            decode=decode_fn,
+        )
+        cls.encode = encode_fn  # type: ignore[method-assign]
+        cls.decode = staticmethod(decode_fn)  # type: ignore[method-assign,assignment]
+        return cls
+
+    return wrap
+
+
+@message("Command")
+@dataclass(frozen=True)
+class Command(Message):
+    """Master → slave. Slave law: ``tau = tau_nm + kp*(q_ref - q) + kd*(dq_ref - dq)``."""
+
+    # Sender monotonic time [ns].
+    stamp_ns: Int64
+    # Random id of this master run, tells a restarted master apart.
+    epoch: UInt64
+    # Master step index.
+    seq: UInt64
+    # Feed-forward torque [N·m].
+    tau_nm: Vec2
+    # Position reference [rad].
+    q_ref_rad: Vec2
+    # Velocity reference [rad/s].
+    dq_ref_rad_s: Vec2
+    # Position gain [N·m/rad].
+    kp_nm_per_rad: Vec2
+    # Velocity gain [N·m·s/rad].
+    kd_nms_per_rad: Vec2
+    # Bit 0: COMMAND_FLAG_SLAVE_DOB.
+    flags: UInt64
+
+
+@message("Feedback")
+@dataclass(frozen=True)
+class Feedback(Message):
+    """Slave → master; echoes the command applied when ``q`` was sampled."""
+
+    # Sender monotonic time [ns].
+    stamp_ns: Int64
+    # Random id of this slave run.
+    epoch: UInt64
+    # Slave step index.
+    seq: UInt64
+    # Seq of the command being applied, NO_SEQ (-1) if none yet.
+    cmd_seq: Int64
+    # That command's stamp_ns [ns] (master clock).
+    cmd_stamp_ns: Int64
+    # That command's epoch.
+    cmd_epoch: UInt64
+    # Joint position [rad].
+    q_rad: Vec2
+    # Joint velocity [rad/s].
+    dq_rad_s: Vec2
+    # Torque applied, DOB included [N·m].
+    tau_nm: Vec2
+    # Bit 0: FEEDBACK_FLAG_WATCHDOG_HOLD, bit 1: FEEDBACK_FLAG_TORQUE_LIMITED.
+    flags: UInt64
+
+
+@message("MasterState")
+@dataclass(frozen=True)
+class MasterState(Message):
+    """Master internal state, one per control step (log only)."""
+
+    stamp_ns: Int64
+    seq: UInt64
+    q_rad: Vec2
+    dq_rad_s: Vec2
+    # Operator reference [rad].
+    q_ref_rad: Vec2
+    # Handle position [m].
+    x_m: Vec2
+    # Reference handle position [m].
+    x_ref_m: Vec2
+    # Predicted slave position [rad] and velocity [rad/s].
+    p_e_rad: Vec2
+    w_e_rad_s: Vec2
+    # Latest delayed slave position [rad].
+    p_d_rad: Vec2
+    # Control torque sent [N·m].
+    u_nm: Vec2
+    # Master DOB estimate [N·m].
+    tau_dis_hat_nm: Vec2
+    # Operator force [N].
+    f_operator_n: Vec2
+    # Step start lateness [ns].
+    loop_late_ns: Int64
+    # Seq of the latest feedback used (NO_SEQ if none).
+    fb_seq: Int64
+    # Measured round trip [ns], -1 unknown.
+    rtt_ns: Int64
+
+
+@message("SlaveState")
+@dataclass(frozen=True)
+class SlaveState(Message):
+    """Slave internal state, one per control step (log only)."""
+
+    stamp_ns: Int64
+    seq: UInt64
+    q_rad: Vec2
+    dq_rad_s: Vec2
+    # End-effector position [m].
+    x_m: Vec2
+    # Applied torque [N·m].
+    tau_nm: Vec2
+    # Slave DOB estimate [N·m].
+    tau_dis_hat_nm: Vec2
+    # Seq of the command applied (NO_SEQ if none).
+    cmd_seq: Int64
+    # Age of that command at application [ns].
+    cmd_age_ns: Int64
+    loop_late_ns: Int64
+    # Same bits as Feedback.flags.
+    flags: UInt64
+    # Commands rejected so far (stale, wrong epoch, undecodable).
+    rejected_total: UInt64
+
+
+@message("RelayRecord")
+@dataclass(frozen=True)
+class RelayRecord(Message):
+    """One message released by the delay relay (log only)."""
+
+    # Actual release time [ns].
+    stamp_ns: Int64
+    # Arrival time at the relay [ns].
+    t_in_ns: Int64
+    # Planned release time [ns].
+    scheduled_ns: Int64
+    # Delay drawn for this message [ns].
+    drawn_delay_ns: Int64
+    # stamp_ns - scheduled_ns [ns].
+    lateness_ns: Int64
+    # DIRECTION_M2S (0) or DIRECTION_S2M (1).
+    direction: UInt64
+    relay_seq: UInt64
+    # Messages waiting after this release.
+    queue_depth: UInt64
+    dropped_total: UInt64
+    # Copies of this message released so far beyond the first.
+    duplicated: UInt64
+
+
+#: Every message type; the recorder, replay and tests iterate over it.
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    Command,
+    Feedback,
+    MasterState,
+    SlaveState,
+    RelayRecord,
+)
+
+_BY_SCHEMA_NAME: Mapping[str, type[Message]] = MappingProxyType(
+    {t.SPEC.schema_name: t for t in MESSAGE_TYPES}
+)
+
+
+def by_schema_name(schema_name: str) -> type[Message] | None:
+    """Message type of a schema name (``teleop_msgs/msg/Command``), ``None`` if unknown."""
+    return _BY_SCHEMA_NAME.get(schema_name)
+
+
+def encode(msg: Message) -> bytes:
+    """Encode any message (same as ``msg.encode()``).
+
+    Raises:
+        MessageError: A field has the wrong type, range or array length.
+    """
+    return msg.encode()
+
+
+def decode(message_type: type[M], data: bytes | bytearray | memoryview) -> M:
+    """Decode ``data`` as ``message_type`` (same as ``message_type.decode(data)``).
+
+    Raises:
+        MessageError: Wrong Python type, length or encapsulation header.
+    """
+    return message_type.decode(data)
+
+
+_FORBIDDEN_PAIR_CHARS = frozenset("/*$?#@")
+
+
+def validate_pair(pair: object) -> str:
+    """Check a station-pair name is one Zenoh key chunk.
+
+    Args:
+        pair: Candidate name, e.g. ``"lab1"``.
+
+    Returns:
+        The name, unchanged.
+
+    Raises:
+        UserError: Not a string, empty, not printable or containing ``/ * $ ? # @``.
+    """
+    if not isinstance(pair, str):
+        raise UserError(f"pair name must be a string, got {type(pair).__name__}")
+    if not pair:
+        raise UserError("pair name must not be empty")
+    bad = sorted(set(pair) & _FORBIDDEN_PAIR_CHARS)
+    if bad:
+        raise UserError(f"pair name {pair!r} must not contain {' '.join(bad)}")
+    if not pair.isprintable():
+        raise UserError(f"pair name {pair!r} must be printable")
+    return pair
+
+
+@dataclass(frozen=True)
+class TopicKeys:
+    """Key expressions of one station pair (see :func:`keys`)."""
+
+    m2s_sent: str
+    m2s_delivered: str
+    s2m_sent: str
+    s2m_delivered: str
+    master_state: str
+    slave_state: str
+    relay_m2s: str
+    relay_s2m: str
+
+
+def keys(pair: str) -> TopicKeys:
+    """Key expressions of station pair ``pair`` by role.
+
+    Raises:
+        UserError: Invalid pair name (see :func:`validate_pair`).
+    """
+    p = f"teleop/{validate_pair(pair)}"
+    return TopicKeys(
+        m2s_sent=f"{p}/m2s/sent",
+        m2s_delivered=f"{p}/m2s/delivered",
+        s2m_sent=f"{p}/s2m/sent",
+        s2m_delivered=f"{p}/s2m/delivered",
+        master_state=f"{p}/master/state",
+        slave_state=f"{p}/slave/state",
+        relay_m2s=f"{p}/relay/m2s",
+        relay_s2m=f"{p}/relay/s2m",
+    )
+
+
+def topics(pair: str) -> dict[str, type[Message]]:
+    """Topic table of station pair ``pair``: key expression → message type.
+
+    Raises:
+        UserError: Invalid pair name (see :func:`validate_pair`).
+    """
+    k = keys(pair)
+    return {
+        k.m2s_sent: Command,
+        k.m2s_delivered: Command,
+        k.s2m_sent: Feedback,
+        k.s2m_delivered: Feedback,
+        k.master_state: MasterState,
+        k.slave_state: SlaveState,
+        k.relay_m2s: RelayRecord,
+        k.relay_s2m: RelayRecord,
+    }

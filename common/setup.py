@@ -1,0 +1,180 @@
+"""Build the robots, nominal model, controller and station constants from a configuration.
+
+Shared by the simulator and the networked stations, so a networked run and a simulated run
+of the same configuration use the same numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from common.channel import (
+    Ar1Delay,
+    ChannelProfile,
+    ConstantDelay,
+    GaussianDelay,
+    TraceDelay,
+    UniformDelay,
+)
+from common.config import Config
+from common.controllers import Controller, make_controller, pd_gains
+from common.core import MasterParams, SlaveParams
+from common.dob import dob_params
+from common.reference import Reference, make_reference
+from common.robots import Robot, make_robot
+
+Pair = tuple[float, float]
+# Gaussian-like delays are bounded at mean + this many standard deviations. [-]
+DELAY_BOUND_SIGMAS = 4.0
+
+
+def delay_upper_bound_s(profile: ChannelProfile) -> float:
+    """Upper bound of the one-way delay a profile produces (Gaussian: mean + 4 sigma). [s]"""
+    d = profile.delay
+    if isinstance(d, ConstantDelay):
+        bound = d.delay_s
+    elif isinstance(d, GaussianDelay | Ar1Delay):
+        bound = d.mean_s + DELAY_BOUND_SIGMAS * d.std_s
+    elif isinstance(d, UniformDelay):
+        bound = d.high_s
+    elif isinstance(d, TraceDelay):
+        bound = max(d.delays_s)
+    else:  # pragma: no cover - exhaustive over DelayModel
+        raise TypeError(f"unknown delay model {d!r}")
+    return max(bound, profile.min_delay_s)
+
+
+def device_robot(config: Config, device: str) -> Robot:
+    """The true robot of the master or the slave (base parameters plus the device's variation)."""
+    dev = getattr(config, device)
+    base = config.robot_params
+    params = dataclasses.replace(
+        base,
+        inertia_scale=base.inertia_scale * dev.inertia_scale,
+        payload_kg=base.payload_kg + dev.payload_kg,
+        coulomb_nm=tuple(float(c) for c in dev.coulomb_nm),
+        viscous_nms_per_rad=tuple(b * dev.viscous_scale for b in base.viscous_nms_per_rad),
+    )
+    return make_robot(config.run.robot, params)
+
+
+def nominal_robot(config: Config) -> Robot:
+    """The robot the observers believe in (eq. 4)."""
+    base = config.robot_params
+    nom = config.nominal
+    params = dataclasses.replace(
+        base,
+        inertia_scale=base.inertia_scale * nom.inertia_scale,
+        payload_kg=nom.payload_kg,
+        coulomb_nm=(0.0, 0.0),
+    )
+    return make_robot(config.run.robot, params)
+
+
+def nominal_model(config: Config) -> tuple[Pair, Pair]:
+    """(J_nom, b_nom): diag M at the mid-workspace configuration and the nominal viscous friction.
+
+    Identical on master, slave and in the predictor (reference notes, section 2).
+    """
+    robot = nominal_robot(config)
+    J = robot.diagonal_inertia(robot.home_q)
+    b = config.nominal.viscous_nms_per_rad or robot.params.viscous_nms_per_rad
+    return (float(J[0]), float(J[1])), (float(b[0]), float(b[1]))
+
+
+def controller_from_config(
+    config: Config, delay_bound_s: tuple[float, float], J_nom: Pair, b_nom: Pair
+) -> Controller:
+    """The configured method with the module's tuning rules."""
+    c = config
+    return make_controller(
+        c.run.method,
+        J_nom=J_nom,
+        b_nom=b_nom,
+        dt_s=c.run.dt_s,
+        omega_n_rad_s=c.pd.omega_n_rad_s,
+        zeta=c.pd.zeta,
+        delay_bound_s=delay_bound_s,
+        smo_slope_c=c.smo.slope_c,
+        smo_k_per_inertia=c.smo.k_per_inertia,
+        smo_boundary_layer=c.smo.boundary_layer,
+        smo_switching_sign=c.smo.switching_sign,
+        smo_history_s=c.smo.history_s,
+        plike_damping_margin=c.plike.damping_margin,
+        plike_use_dob=c.plike.use_dob,
+        cdob_cutoff_rad_s=c.cdob.cutoff_rad_s,
+    )
+
+
+def master_params(config: Config, delay_bound_s: tuple[float, float]) -> MasterParams:
+    """Constants of the master station."""
+    J_nom, b_nom = nominal_model(config)
+    return MasterParams(
+        controller=controller_from_config(config, delay_bound_s, J_nom, b_nom),
+        dob=dob_params(J_nom, b_nom, config.dob.cutoff_rad_s, config.run.dt_s),
+        torque_limit_nm=config.master.torque_limit_nm,
+    )
+
+
+def slave_params(config: Config) -> SlaveParams:
+    """Constants of the slave station."""
+    J_nom, b_nom = nominal_model(config)
+    s = config.safety
+    return SlaveParams(
+        dob=dob_params(J_nom, b_nom, config.dob.cutoff_rad_s, config.run.dt_s),
+        hold_gains=pd_gains(J_nom, s.hold_omega_n_rad_s, 1.0),
+        torque_limit_nm=config.slave.torque_limit_nm,
+        watchdog_ns=round(s.watchdog_s * 1e9),
+        max_command_age_ns=round(s.max_command_age_s * 1e9),
+        max_command_torque_nm=s.max_command_torque_nm,
+        max_command_angle_rad=s.max_command_angle_rad,
+    )
+
+
+def reference_from_config(config: Config, robot: Robot) -> Reference:
+    """The operator reference of the run, sampled at the loop rate."""
+    r = config.reference
+    return make_reference(
+        config.run.reference,
+        robot,
+        dt_s=config.run.dt_s,
+        draw_s=r.draw_s,
+        lead_s=r.lead_s,
+        hold_s=r.hold_s,
+        scale=r.scale,
+    )
+
+
+class Disturbance(NamedTuple):
+    """External joint torque on a device: constant plus sine (Lemma 1's test input)."""
+
+    constant_nm: Pair
+    sine_nm: Pair
+    sine_hz: float
+
+    def at(self, t_s: float) -> np.ndarray:
+        """Torque at time t. [N m]"""
+        s = np.sin(2.0 * np.pi * self.sine_hz * t_s)
+        return np.array(
+            [self.constant_nm[0] + self.sine_nm[0] * s, self.constant_nm[1] + self.sine_nm[1] * s]
+        )
+
+    @property
+    def active(self) -> bool:
+        """Whether any disturbance is configured."""
+        return any(self.constant_nm) or any(self.sine_nm)
+
+
+def device_disturbance(config: Config, device: str) -> Disturbance:
+    """The configured external disturbance of one device."""
+    dev = getattr(config, device)
+    return Disturbance(dev.disturbance_nm, dev.disturbance_sine_nm, dev.disturbance_sine_hz)
+
+
+def describe_setup(config: Config, controller: Controller) -> dict[str, Any]:
+    """Derived numbers worth recording next to the configuration."""
+    J_nom, b_nom = nominal_model(config)
+    return {"J_nom": list(J_nom), "b_nom": list(b_nom), "controller": controller.describe()}
