@@ -775,6 +775,8 @@ def _profile_from_table(
             kwargs["min_delay_s"] = _as_float(table["min_delay_s"], "min_delay_s")
         return ChannelProfile(**kwargs)
     except UserError as exc:
+        if where.startswith("bad delay spec") and str(exc).startswith("bad delay spec"):
+            raise
         raise UserError(f"{where}: {exc}") from None
 
 
@@ -818,7 +820,7 @@ def parse_delay_spec(text: str) -> ChannelProfile:
         if key == "delay" or key in table:
             raise UserError(f"bad delay spec {text!r}: repeated option {key!r}")
         table[key] = value.strip()
-    return _profile_from_table(table, f"delay spec {text.strip()!r}", None)
+    return _profile_from_table(table, f"bad delay spec {text.strip()!r}", None)
 
 
 def load_profile_file(path: Path | str) -> tuple[ChannelProfile, ChannelProfile]:

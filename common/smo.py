@@ -57,7 +57,10 @@ class SmoParams(NamedTuple):
 class SmoState(NamedTuple):
     """Observer state per joint."""
 
-    p_hat: Pair  # intermediate position p^ [rad]
+    # p^_k minus the half trapezoid step of the next velocity sample: p^ integrates
+    # w^ = w_d + eta with the trapezoidal rule over the sampled w_d (consistent with how a
+    # sampled position follows its velocity), completed when that sample arrives. [rad]
+    p_hat: Pair
     eta: Pair  # w^ - w_d [rad/s]
     p_e: Pair  # predicted slave position p(t + T1) [rad]
     w_e: Pair  # predicted slave velocity w(t + T1) [rad/s]
@@ -117,15 +120,6 @@ def _switch(sigma: float, phi: float) -> float:
     return 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
 
 
-def sliding_variable(params: SmoParams, state: SmoState, p_d: Pair) -> Pair:
-    """Sliding variable sigma = de/dt + C e, eq. (20), with de/dt = -eta (eq. 21). [rad/s]"""
-    C = params.slope_c
-    return (
-        -state.eta[0] + C * (p_d[0] - state.p_hat[0]),
-        -state.eta[1] + C * (p_d[1] - state.p_hat[1]),
-    )
-
-
 def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) -> SmoState:
     """Advance the observer one period.
 
@@ -145,28 +139,34 @@ def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) 
     """
     C = params.slope_c
     dt = params.dt_s
+    half = 0.5 * dt
     phi = params.boundary_layer
     sgn = params.switching_sign
-    out_p_hat = [0.0, 0.0]
-    out_eta = [0.0, 0.0]
-    out_p_e = [0.0, 0.0]
-    out_w_e = [0.0, 0.0]
+    out = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
     for i in (0, 1):
         eta = state.eta[i]
-        p_hat = state.p_hat[i]
-        e = p_d[i] - p_hat
-        sigma = -eta + C * e
+        p_hat = state.p_hat[i] + half * w_d[i]  # complete the trapezoid: p^_k
+        sigma = -eta + C * (p_d[i] - p_hat)  # (19)-(21): e = p_d - p^, de/dt = -eta
         # eta' = -C eta + s (K/J) sgn(sigma)   (from (16), (24), (25))
-        out_eta[i] = eta + dt * (-C * eta + sgn * (params.K[i] / params.J[i]) * _switch(sigma, phi))
-        out_p_hat[i] = p_hat + dt * (w_d[i] + eta)  # (15), w_hat = w_d + eta
+        out[1][i] = eta + dt * (-C * eta + sgn * (params.K[i] / params.J[i]) * _switch(sigma, phi))
+        out[0][i] = p_hat + dt * eta + half * w_d[i]  # (15), w^ = w_d + eta
         # (26): J w_e' = -b w_e + u + J C eta, exact ZOH
         v = u[i] + params.J[i] * C * eta
         w_e = state.w_e[i]
-        out_p_e[i] = state.p_e[i] + params.gamma[i] * w_e + params.delta[i] * v
-        out_w_e[i] = params.alpha[i] * w_e + params.beta[i] * v
+        out[2][i] = state.p_e[i] + params.gamma[i] * w_e + params.delta[i] * v
+        out[3][i] = params.alpha[i] * w_e + params.beta[i] * v
     return SmoState(
-        p_hat=(out_p_hat[0], out_p_hat[1]),
-        eta=(out_eta[0], out_eta[1]),
-        p_e=(out_p_e[0], out_p_e[1]),
-        w_e=(out_w_e[0], out_w_e[1]),
+        p_hat=(out[0][0], out[0][1]),
+        eta=(out[1][0], out[1][1]),
+        p_e=(out[2][0], out[2][1]),
+        w_e=(out[3][0], out[3][1]),
+    )
+
+
+def sliding_variable(params: SmoParams, state: SmoState, p_d: Pair, w_d: Pair) -> Pair:
+    """Sliding variable sigma = de/dt + C e of eq. (20) at the current measurement. [rad/s]"""
+    C, half = params.slope_c, 0.5 * params.dt_s
+    return (
+        -state.eta[0] + C * (p_d[0] - state.p_hat[0] - half * w_d[0]),
+        -state.eta[1] + C * (p_d[1] - state.p_hat[1] - half * w_d[1]),
     )

@@ -1,0 +1,281 @@
+"""DOB (Lemma 1), SMO (Lemma 2, eq. 25 sign), controllers and the station cores."""
+
+import math
+
+import numpy as np
+import pytest
+
+from common.config import Config, resolve
+from common.controllers import make_controller
+from common.core import (
+    AppliedCommand,
+    PlayoutBuffer,
+    slave_apply,
+    slave_init,
+    slave_receive,
+    slave_step,
+)
+from common.dob import dob_init, dob_params, dob_step
+from common.errors import UserError
+from common.robots import make_robot
+from common.setup import device_robot, nominal_model, slave_params
+from common.smo import sliding_variable, smo_init, smo_params, smo_step, zoh_coefficients
+
+DT = 1e-3
+DT_NS = 1_000_000
+
+
+def _nominal_response(J, b, u_seq, q0, w0=(0.0, 0.0)):
+    """Exact ZOH response of J dw/dt + b w = u per joint (the model Lemma 1 promises)."""
+    co = [zoh_coefficients(J[i], b[i], DT) for i in (0, 1)]
+    p = list(q0)
+    w = list(w0)
+    out = []
+    for u in u_seq:
+        out.append(tuple(p))
+        for i in (0, 1):
+            a, be, g, d = co[i]
+            p[i] = p[i] + g * w[i] + d * u[i]
+            w[i] = a * w[i] + be * u[i]
+    return np.array(out)
+
+
+def _run_joint(robot_kind, use_dob, steps=3000, disturbance=(0.0, 0.0), sine=(0.0, 0.0)):
+    """Drive one robot's joints with a known torque and the slave core's DOB on or off.
+
+    The constant disturbance acts from the start; the comparison window begins after a
+    1 s warm-up (the DOB has converged; a step's first-period impulse is not Lemma 1's
+    subject). The 0.5 Hz sine starts with the window.
+    """
+    cfg = resolve(None, [], robot=robot_kind)
+    robot = device_robot(cfg, "slave")
+    J, b = nominal_model(cfg)
+    sp = slave_params(cfg)
+    q = robot.home_q.copy()
+    dq = np.zeros(2)
+    state = slave_init(sp, tuple(q))
+    warm = 1000
+    # torque of a smooth 0.2 rad motion q_d = A (1 - cos w t) of the nominal joint
+    amp, w1, w2 = 0.1, 2 * math.pi * 0.7, 2 * math.pi * 0.4
+    u_seq, q_log = [], []
+    start = None
+    for k in range(warm + steps):
+        t = (k - warm) * DT
+        u = (0.0, 0.0)
+        if k >= warm:
+            u = (
+                J[0] * amp * w1 * w1 * math.cos(w1 * t) + b[0] * amp * w1 * math.sin(w1 * t),
+                -(J[1] * amp * w2 * w2 * math.cos(w2 * t) + b[1] * amp * w2 * math.sin(w2 * t)),
+            )
+            if start is None:
+                start = (q.copy(), dq.copy())
+            u_seq.append(u)
+            q_log.append(q.copy())
+        cmd = AppliedCommand(1, k, k * DT_NS, u, (0, 0), (0, 0), (0, 0), (0, 0), int(use_dob))
+        state, reason = slave_receive(sp, state, cmd, k * DT_NS)
+        assert reason == ""
+        state = slave_apply(state, cmd, k * DT_NS)
+        state, out = slave_step(sp, state, k * DT_NS, tuple(q), tuple(dq))
+        d = np.array(disturbance)
+        if k >= warm:
+            d = d + np.array(sine) * math.sin(2 * math.pi * 0.5 * t)
+        q, dq = robot.step(q, dq, np.asarray(out.tau), DT, tau_ext=-d)
+    # the slave applies command k during period k: its state at k reflects u_0..u_{k-1}
+    nominal = _nominal_response(J, b, u_seq, start[0], start[1])
+    return np.array(q_log), nominal
+
+
+@pytest.mark.parametrize("robot_kind", ["scara", "pantograph"])
+def test_lemma1_dob_linearizes_nonlinear_joint(robot_kind):
+    """Lemma 1: configuration-dependent inertia, Coriolis and a constant + 0.5 Hz disturbance
+    are rejected; the joint follows J_nom dw/dt + b_nom w = tau_ref within 5 % of the motion
+    over 3 s, and without the DOB it misses by more than 10 times as much."""
+    J, _ = nominal_model(resolve(None, [], robot=robot_kind))
+    dist = (5.0 * J[0], -4.0 * J[1])
+    sine = (4.0 * J[0], 4.0 * J[1])
+    q, nominal = _run_joint(robot_kind, True, disturbance=dist, sine=sine)
+    motion = np.abs(nominal - nominal[0]).max()
+    err = np.abs(q - nominal).max()
+    assert motion > 0.05
+    assert err < 0.05 * motion, (err, motion)
+    q_off, nominal_off = _run_joint(robot_kind, False, disturbance=dist, sine=sine)
+    err_off = np.abs(q_off - nominal_off).max()
+    assert err_off > 10 * err, (err_off, err)
+
+
+def test_dob_estimates_constant_disturbance_exactly():
+    p = dob_params((0.01, 0.02), (0.05, 0.0), 1000.0, DT)
+    s = dob_init(p, (0.0, 0.0))
+    J = (0.01, 0.02)
+    b = (0.05, 0.0)
+    d = (0.3, -0.2)
+    w = [0.0, 0.0]
+    tau_prev = (0.1, 0.05)
+    for _ in range(200):
+        # exact nominal plant with disturbance, torque held over the period
+        for i in (0, 1):
+            a, be, _, _ = zoh_coefficients(J[i], b[i], DT)
+            w[i] = a * w[i] + be * (tau_prev[i] - d[i])
+        s, est = dob_step(p, s, tau_prev, tuple(w))
+    assert est == pytest.approx(d, abs=1e-9)
+
+
+# ----------------------------------------------------------------------------- Lemma 2
+
+
+def _lemma2(switching_sign, steps=8000, T1=0.3, T2=0.2):
+    J, b = (0.01, 0.01), (0.05, 0.05)
+    params = smo_params(J, b, 20.0, (0.02, 0.02), 0.05, DT, switching_sign)
+    n1, n2 = round(T1 / DT), round(T2 / DT)
+    co = [zoh_coefficients(J[i], b[i], DT) for i in (0, 1)]
+    p = [[0.0, 0.0]]
+    w = [[0.0, 0.0]]
+    u_hist = []
+    # Observer starts wrong: offset intermediate position and a wrong velocity prediction.
+    st = smo_init((0.0, 0.0))._replace(p_hat=(0.01, -0.01), w_e=(0.5, -0.3))
+    w_e, sigma = [], []
+    for k in range(steps):
+        t = k * DT
+        u = (0.02 * math.sin(2 * math.pi * 0.5 * t), 0.015 * math.cos(2 * math.pi * 0.3 * t))
+        u_hist.append(u)
+        u_applied = u_hist[k - n1] if k >= n1 else (0.0, 0.0)
+        i_meas = max(0, k - n2)
+        pd_, wd_ = tuple(p[i_meas]), tuple(w[i_meas])
+        w_e.append(st.w_e)
+        sigma.append(sliding_variable(params, st, pd_, wd_)[0])
+        st = smo_step(params, st, u, pd_, wd_)
+        pn, wn = list(p[-1]), list(w[-1])
+        for i in (0, 1):
+            a, be, g, d = co[i]
+            pn[i] = pn[i] + g * wn[i] + d * u_applied[i]
+            wn[i] = a * wn[i] + be * u_applied[i]
+        p.append(pn)
+        w.append(wn)
+        if not all(math.isfinite(v) for v in st.p_hat):
+            break
+    return np.array(w_e), np.array(w), n1, np.array(sigma)
+
+
+def test_lemma2_smo_predicts_velocity_t_plus_T1():
+    w_e, w, n1, _ = _lemma2(+1)
+    k = np.arange(len(w_e) - n1)
+    err = np.abs(w_e[k] - w[k + n1])
+    assert err[:100].max() > 0.1  # started wrong
+    assert err[-1000:].max() < 1e-4  # omega_e(t) -> omega(t + T1), eq. (36)
+
+
+def test_printed_sign_of_eq25_diverges():
+    _, _, _, sigma_ok = _lemma2(+1, steps=3000)
+    _, _, _, sigma_bad = _lemma2(-1, steps=3000)
+    assert abs(sigma_ok[-1]) < 1e-6
+    # printed sign: d sigma/dt = +(K/J) sgn(sigma), |sigma| grows at K/J = 2 rad/s^2 for ever
+    assert abs(sigma_bad[-1]) > 0.9 * 2.0 * 3.0
+    assert np.all(np.diff(np.abs(sigma_bad)) >= 0.0)
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+def test_plike_damping_condition_checked_against_delay_bound():
+    kw = dict(J_nom=(1e-3, 1e-3), b_nom=(5e-4, 5e-4), dt_s=DT, omega_n_rad_s=15.0, zeta=1.0)
+    ctrl = make_controller("plike", delay_bound_s=(0.6, 0.6), **kw)
+    K, B = ctrl.plike_k[0], ctrl.plike_b[0]
+    assert 4 * B * B > K * K * 1.2**2
+    with pytest.raises(UserError, match="damping condition"):
+        make_controller("plike", delay_bound_s=(0.6, 0.6), plike_damping_margin=0.9, **kw)
+
+
+def test_unknown_method_is_user_error():
+    with pytest.raises(UserError, match="unknown method"):
+        make_controller(
+            "magic",
+            J_nom=(1, 1),
+            b_nom=(0, 0),
+            dt_s=DT,
+            omega_n_rad_s=1,
+            zeta=1,
+            delay_bound_s=(0, 0),
+        )
+
+
+# ------------------------------------------------------------------------- slave safety
+
+
+def _cmd(seq, tau=(0.0, 0.0), epoch=1, stamp=None):
+    return AppliedCommand(
+        epoch,
+        seq,
+        seq * DT_NS if stamp is None else stamp,
+        tau,
+        (0, 0),
+        (0, 0),
+        (0, 0),
+        (0, 0),
+        1,
+    )
+
+
+def test_slave_rejects_bad_commands_and_counts_them():
+    sp = slave_params(Config())
+    st = slave_init(sp, (0.6, 2.5))
+    st, r = slave_receive(sp, st, _cmd(5), 5 * DT_NS)
+    assert r == ""
+    st = slave_apply(st, _cmd(5), 5 * DT_NS)
+    st, _ = slave_step(sp, st, 5 * DT_NS, (0.6, 2.5), (0.0, 0.0))
+    cases = [
+        (_cmd(6, tau=(math.nan, 0.0)), "non-finite"),
+        (_cmd(7, tau=(1e9, 0.0)), "out-of-range"),
+        (_cmd(4), "not-newer"),
+        (_cmd(9, epoch=2), "foreign-epoch"),
+        (_cmd(10, stamp=-(10**10)), "too-old"),
+    ]
+    for cmd, reason in cases:
+        st, got = slave_receive(sp, st, cmd, 10 * DT_NS)
+        assert got == reason
+    assert st.rejected == len(cases)
+    assert dict(st.reject_reasons) == {r: 1 for _, r in cases}
+
+
+def test_watchdog_holds_and_resumes():
+    sp = slave_params(Config())
+    st = slave_init(sp, (0.6, 2.5))
+    st = slave_apply(st, _cmd(0), 0)
+    st, out = slave_step(sp, st, 0, (0.6, 2.5), (0, 0))
+    assert not st.holding
+    assert out.cmd_seq == 0
+    t = sp.watchdog_ns + DT_NS
+    st, out = slave_step(sp, st, t, (0.61, 2.5), (0, 0))
+    assert st.holding
+    assert out.cmd_seq == -1
+    assert out.flags & 1
+    assert st.q_hold == (0.61, 2.5)
+    st = slave_apply(st, _cmd(1000), t)
+    st, out = slave_step(sp, st, t + DT_NS, (0.61, 2.5), (0, 0))
+    assert not st.holding
+    assert out.cmd_seq == 1000
+
+
+def test_playout_buffer_releases_in_order_after_constant_delay():
+    buf = PlayoutBuffer(DT_NS, 100 * DT_NS)
+    rng = np.random.default_rng(0)
+    arrivals = [(s, s * DT_NS + int(rng.normal(50e6, 5e6))) for s in range(2000)]
+    arrivals.sort(key=lambda a: a[1])
+    released = []
+    i = 0
+    for t in range(0, 2500 * DT_NS, DT_NS):
+        while i < len(arrivals) and arrivals[i][1] <= t:
+            buf.push(arrivals[i][0], arrivals[i][0], arrivals[i][1])
+            i += 1
+        item = buf.pop_due(t)
+        if item is not None:
+            released.append((item, t))
+    seqs = [s for s, _ in released]
+    assert seqs == sorted(seqs)
+    assert len(seqs) == 2000
+    lags = {t - s * DT_NS for s, t in released}
+    assert len(lags) == 1  # constant delay
+    assert buf.late == 0
+
+
+def test_robot_for_controller_defaults_is_pantograph():
+    assert make_robot("pantograph").kind == "pantograph"
