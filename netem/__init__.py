@@ -1,1 +1,1 @@
-"""teleop package."""
+"""teleop-netem: the Zenoh router that delays teleop traffic (see ``netem.relay``)."""

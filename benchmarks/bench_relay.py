@@ -1,0 +1,191 @@
+"""Benchmark of teleop-netem: 1 kHz each way through the relay under N(0.5 s, 0.025 s).
+
+Starts the relay and two station stand-ins (separate processes on loopback): the "master"
+publishes probes on ``teleop/bench/m2s/sent`` and receives ``.../s2m/delivered``, the
+"slave" the reverse. Reports, per direction: relay lateness p50/p99/max (measured inside
+the relay, actual minus scheduled release), realized end-to-end delay mean/sigma versus the
+profile, overhead beyond the drawn delay, loss, and CPU% of every process.
+
+    python benchmarks/bench_relay.py [--duration-s 10] [--rate-hz 1000]
+        [--delay gaussian:0.5,0.025] [--record /tmp/bench.mcap] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import zenoh
+
+from common.channel import delay_moments, parse_delay_spec
+from netem.probe import Receiver, client_session, free_port, paced_publish, relay
+from netem.relay import ADMIN_KEY
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
+
+
+def station(args: argparse.Namespace) -> int:
+    """One station stand-in: publish its direction, receive the other, print JSON."""
+    tx, rx = ("m2s", "s2m") if args.station == "master" else ("s2m", "m2s")
+    n = round(args.duration_s * args.rate_hz)
+    with client_session(args.connect) as s:
+        receiver = Receiver(s, f"teleop/bench/{rx}/delivered")
+        # BLOCK: loss measured here is the relay's, not the station publisher's DROP
+        pub = s.declare_publisher(
+            f"teleop/bench/{tx}/sent",
+            express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        time.sleep(0.5)
+        print("go", flush=True)
+        sys.stdin.readline()
+        c0, t0 = time.process_time(), time.monotonic()
+        paced_publish([pub], n, args.rate_hz)
+        time.sleep(args.tail_s)
+        cpu = (time.process_time() - c0) / (time.monotonic() - t0)
+        got = list(receiver.got)
+    d = np.array([(t - t_send) * 1e-9 for _, t_send, t in got])
+    seqs = {seq for seq, _, _ in got}
+    print(
+        json.dumps(
+            {
+                "direction_received": rx,
+                "sent": n,
+                "received": len(got),
+                "unique": len(seqs),
+                "delay_mean_s": float(d.mean()) if len(d) else None,
+                "delay_std_s": float(d.std()) if len(d) else None,
+                "delay_p50_s": float(np.median(d)) if len(d) else None,
+                "cpu_fraction": cpu,
+            }
+        ),
+        flush=True,
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration-s", type=float, default=10.0)
+    p.add_argument("--rate-hz", type=float, default=1000.0)
+    p.add_argument("--delay", default="gaussian:0.5,0.025")
+    p.add_argument("--record", help="let the relay record to this MCAP file")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--station", choices=("master", "slave"), help=argparse.SUPPRESS)
+    p.add_argument("--connect", help=argparse.SUPPRESS)
+    p.add_argument("--tail-s", type=float, default=1.0, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.station:
+        return station(args)
+
+    mean_s, std_s = delay_moments(parse_delay_spec(args.delay).delay)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    relay_args = ["--listen", ep, "--delay", args.delay, "--seed", "1"]
+    if args.record:
+        relay_args += ["--record", args.record]
+    tail_s = mean_s + 6 * std_s + 0.5
+    with relay(relay_args) as r:
+        stations = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    __file__,
+                    "--station",
+                    role,
+                    "--connect",
+                    ep,
+                    "--duration-s",
+                    str(args.duration_s),
+                    "--rate-hz",
+                    str(args.rate_hz),
+                    "--tail-s",
+                    str(tail_s),
+                ],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
+            )
+            for role in ("master", "slave")
+        ]
+        try:
+            for st in stations:
+                assert st.stdout.readline().strip() == "go"
+            relay_cpu0, t0 = cpu_s(r.proc.pid), time.monotonic()
+            for st in stations:
+                st.stdin.write("\n")
+                st.stdin.flush()
+            results = [
+                json.loads(st.communicate(timeout=args.duration_s + tail_s + 60)[0])
+                for st in stations
+            ]
+            relay_cpu = (cpu_s(r.proc.pid) - relay_cpu0) / (time.monotonic() - t0)
+            with client_session(ep) as s:
+                status = json.loads(
+                    next(iter(s.get(ADMIN_KEY, timeout=5.0))).ok.payload.to_string()
+                )
+        finally:
+            for st in stations:
+                if st.poll() is None:
+                    st.kill()
+        r.stop()
+
+    out = {
+        "profile": args.delay,
+        "rate_hz": args.rate_hz,
+        "duration_s": args.duration_s,
+        "relay_cpu_fraction": relay_cpu,
+        "directions": {},
+    }
+    print(f"profile {args.delay}, {args.rate_hz:g} Hz each way, {args.duration_s:g} s")
+    for res, role in zip(results, ("master", "slave"), strict=True):
+        d = res["direction_received"]
+        rs = status["stats"][d]
+        row = {
+            **res,
+            "station_receiving": role,
+            "loss": 1.0 - res["unique"] / res["sent"],
+            "relay_lateness_p50_s": rs["lateness_p50_s"],
+            "relay_lateness_p99_s": rs["lateness_p99_s"],
+            "relay_lateness_max_s": rs["lateness_max_s"],
+            "relay_delay_mean_s": rs["delay_mean_s"],
+            "relay_delay_std_s": rs["delay_std_s"],
+            "relay_dropped": rs["dropped"],
+            "relay_in": rs["in"],
+            "relay_out": rs["out"],
+        }
+        out["directions"][d] = row
+        rel_std = (res["delay_std_s"] / std_s - 1) * 100 if std_s else 0.0
+        print(
+            f"{d}: sent {res['sent']} relay in {rs['in']} out {rs['out']} received "
+            f"{res['received']} (loss {row['loss']:.2%}) | "
+            f"relay lateness p50 {rs['lateness_p50_s'] * 1e6:.0f} us p99 "
+            f"{rs['lateness_p99_s'] * 1e6:.0f} us max {rs['lateness_max_s'] * 1e3:.2f} ms | "
+            f"end-to-end mean {res['delay_mean_s'] * 1e3:.2f} ms "
+            f"(profile {mean_s * 1e3:.1f}, diff {(res['delay_mean_s'] - mean_s) * 1e3:+.2f}) "
+            f"sigma {res['delay_std_s'] * 1e3:.2f} ms "
+            f"(profile {std_s * 1e3:.1f}, {rel_std:+.1f} %) | "
+            f"in-relay mean {rs['delay_mean_s'] * 1e3:.2f} ms "
+            f"sigma {rs['delay_std_s'] * 1e3:.2f} ms | "
+            f"station CPU {res['cpu_fraction']:.1%}"
+        )
+    print(f"relay CPU {relay_cpu:.1%} of one core")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

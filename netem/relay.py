@@ -1,0 +1,987 @@
+"""``teleop-netem``: the delay relay between the master and slave stations.
+
+A Zenoh **router** (stations connect as clients, so no traffic can bypass it; multicast
+scouting off). For every station pair P it subscribes ``teleop/P/m2s/sent`` and
+``teleop/P/s2m/sent``, holds each message for the delay its direction's profile draws
+(:func:`common.channel.draw_detailed` and :class:`common.channel.DelayLine`, the code the
+simulator runs) and republishes the bytes unchanged, with their encoding, attachment,
+priority and timestamp, on ``.../delivered`` (express). The relay never decodes payloads.
+
+Threads (``../shared/reference/netem.md`` Sec. 8):
+
+* Zenoh subscriber callbacks take ``t_in = monotonic_ns()``, draw under one short lock,
+  push onto the delay line and notify the release thread only when the head changed.
+  They never wait for anything but that lock; recording only enqueues.
+* ONE release thread sleeps on a ``threading.Condition`` until the head deadline, with
+  1 ns timer slack (``prctl(PR_SET_TIMERSLACK, 1)``), no busy-waiting, then publishes
+  everything due in deadline order. Late messages go out at once and their lateness
+  (actual minus scheduled release) is counted.
+* Bounded: the delay line holds ``--capacity`` messages (drop-newest, counted), the
+  recorder queue ``--record-queue`` (counted). Publishers use ``congestion_control=DROP``
+  by default, so a slow or stuck consumer cannot stall the release thread (a put gives up
+  after zenoh's ``wait_before_drop``, 1 ms); the TX queues are enlarged to 16 batches,
+  which removes the express-mode drops of zenoh.md Sec. 5.2 in practice.
+
+Runtime profile changes (no restart): a query or a put on ``teleop/@netem/profile`` with
+JSON ``{"direction": "m2s"|"s2m"|"both", "spec": SPEC, "pair": P (optional)}`` (or
+``"profile": <common.channel.describe() dict>`` instead of ``spec``). The swap is atomic and
+applies to messages arriving after it; in-flight messages keep their release times (in
+``independent`` mode new messages may overtake them after a delay decrease, in ``fifo`` mode
+they queue behind them). Without ``pair`` the change sets the direction's default and
+applies to every pair. A query gets the applied profiles as its reply (or an error); a put
+is acknowledged on ``teleop/@netem/profile/ack``. Each change is logged on stderr and as an
+MCAP event. An empty query returns the current profiles and counters.
+
+Usage::
+
+    teleop-netem [--listen tcp/127.0.0.1:7447] [--delay SPEC|FILE.toml]
+                 [--delay-m2s SPEC] [--delay-s2m SPEC] [--seed N] [--pair P ...]
+                 [--record PATH.mcap]
+    teleop-netem set --connect tcp/127.0.0.1:7447 [--pair P] [--direction both] --delay SPEC
+"""
+
+from __future__ import annotations
+
+import argparse
+import array
+import contextlib
+import ctypes
+import json
+import logging
+import math
+import os
+import re
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, NoReturn
+
+import zenoh
+
+from common.channel import (
+    DEFAULT_CAPACITY,
+    DEFAULT_SPEC,
+    DIRECTIONS,
+    ChannelProfile,
+    ChannelRngs,
+    ChannelState,
+    DelayLine,
+    describe,
+    draw_detailed,
+    format_spec,
+    parse_profile_argument,
+    profile_from_dict,
+)
+from common.errors import UserError
+from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, topics, validate_pair
+
+log = logging.getLogger("teleop-netem")
+
+ADMIN_KEY = "teleop/@netem/profile"
+ACK_KEY = "teleop/@netem/profile/ack"
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+NODE_NAME = "netem"
+_PR_SET_TIMERSLACK = 29
+_DIRECTION_CODE = {"m2s": DIRECTION_M2S, "s2m": DIRECTION_S2M}
+# Per-direction cap on stored lateness / delay samples for percentiles (~1.4 h at 1 kHz).
+_MAX_SAMPLES = 5_000_000
+
+_ENDPOINT_RE = re.compile(
+    r"^(?P<proto>tcp|udp|tls|quic)/"
+    r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]*[A-Za-z0-9])?)"
+    r":(?P<port>[0-9]{1,5})(?:[?#].*)?$"
+)
+
+
+def validate_endpoint(text: str) -> str:
+    """Check a Zenoh endpoint of the form ``tcp/HOST:PORT`` (also ``udp``, ``tls``, ``quic``).
+
+    Args:
+        text: Endpoint, e.g. ``tcp/127.0.0.1:7447`` or ``tls/[::1]:7447``; zenoh
+            ``?metadata`` / ``#config`` suffixes are allowed.
+
+    Returns:
+        The endpoint unchanged.
+
+    Raises:
+        UserError: Not of that form or port out of range.
+    """
+    m = _ENDPOINT_RE.match(text or "")
+    if m is None:
+        raise UserError(
+            f"bad endpoint {text!r}: expected tcp/HOST:PORT, udp/HOST:PORT, tls/HOST:PORT "
+            "or quic/HOST:PORT"
+        )
+    if int(m.group("port")) > 65535:
+        raise UserError(f"bad endpoint {text!r}: port must be in 0..65535")
+    return text
+
+
+def set_timer_slack_ns(slack_ns: int = 1) -> bool:
+    """Set the calling thread's timer slack (Linux ``prctl``); no-op elsewhere.
+
+    Args:
+        slack_ns: Slack [ns]; the kernel default is 50 000 ns.
+
+    Returns:
+        Whether the call succeeded.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+@dataclass
+class DirectionStats:
+    """Counters of one direction over all pairs (mutated under the relay lock)."""
+
+    n_in: int = 0
+    n_out: int = 0
+    lost: int = 0
+    dropped: int = 0
+    duplicated: int = 0
+    publish_errors: int = 0
+    lateness_ns: array.array = field(default_factory=lambda: array.array("q"))
+    realized_ns: array.array = field(default_factory=lambda: array.array("q"))
+    # Welford running moments of the realized delay [s]
+    _n: int = 0
+    _mean: float = 0.0
+    _m2: float = 0.0
+    max_lateness_ns: int = 0
+
+    def add_release(self, lateness_ns: int, realized_ns: int) -> None:
+        """Account one released copy."""
+        self.n_out += 1
+        if lateness_ns > self.max_lateness_ns:
+            self.max_lateness_ns = lateness_ns
+        if len(self.lateness_ns) < _MAX_SAMPLES:
+            self.lateness_ns.append(lateness_ns)
+            self.realized_ns.append(realized_ns)
+        x = realized_ns * 1e-9
+        self._n += 1
+        d = x - self._mean
+        self._mean += d / self._n
+        self._m2 += d * (x - self._mean)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able figures: counts, lateness percentiles [s], realized delay mean/std [s]."""
+        lat = sorted(self.lateness_ns)
+
+        def pct(q: float) -> float:
+            if not lat:
+                return math.nan
+            return lat[min(len(lat) - 1, int(q * (len(lat) - 1) + 0.5))] * 1e-9
+
+        std = math.sqrt(self._m2 / (self._n - 1)) if self._n > 1 else math.nan
+        return {
+            "in": self.n_in,
+            "out": self.n_out,
+            "lost": self.lost,
+            "dropped": self.dropped,
+            "duplicated": self.duplicated,
+            "publish_errors": self.publish_errors,
+            "lateness_p50_s": pct(0.50),
+            "lateness_p99_s": pct(0.99),
+            "lateness_max_s": self.max_lateness_ns * 1e-9 if lat else math.nan,
+            "delay_mean_s": self._mean if self._n else math.nan,
+            "delay_std_s": std,
+        }
+
+
+@dataclass
+class Stream:
+    """One direction of one station pair."""
+
+    pair: str
+    direction: str
+    delivered_key: str
+    rngs: ChannelRngs
+    profile: ChannelProfile
+    state: ChannelState = field(default_factory=ChannelState)
+    next_seq: int = 0
+    # recorder channel ids (sent, delivered, relay record), None without recording
+    channels: tuple[int, int, int] | None = None
+    publishers: dict[int, zenoh.Publisher] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- relay
+
+
+class Relay:
+    """Delay relay on an open zenoh session (the process's router).
+
+    Args:
+        session: Open zenoh session (router mode).
+        profiles: Default profile per direction (``{"m2s": ..., "s2m": ...}``).
+        seed: Run seed; each (pair, direction) derives its own streams.
+        pairs: Pairs to serve; empty = any pair seen.
+        capacity: Delay line bound [messages] (drop-newest when full).
+        recorder: A ``common.recorder.ThreadedRecorder`` or None.
+        congestion: Zenoh congestion control of the republishers.
+        rt_priority: SCHED_FIFO priority of the release thread; 0 = normal scheduling.
+        clock_ns: Monotonic clock [ns] (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        profiles: dict[str, ChannelProfile],
+        *,
+        seed: int = 0,
+        pairs: Sequence[str] = (),
+        capacity: int = DEFAULT_CAPACITY,
+        recorder: Any = None,
+        congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
+        rt_priority: int = 0,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self.session = session
+        self.seed = seed
+        self.pairs = tuple(pairs)
+        self.recorder = recorder
+        self.congestion = congestion
+        self.rt_priority = rt_priority
+        self._clock_ns = clock_ns
+        self._defaults = dict(profiles)
+        self._pair_overrides: dict[tuple[str, str], ChannelProfile] = {}
+        self._line = DelayLine(capacity)
+        self._cond = threading.Condition(threading.Lock())
+        self._streams: dict[str, Stream] = {}
+        self._stop = False
+        self.stats = {d: DirectionStats() for d in DIRECTIONS}
+        self.timer_slack_ok = False
+        self._thread = threading.Thread(target=self._release_loop, name="netem-release")
+        self._declared: list[Any] = []
+        self._ack_pub: zenoh.Publisher | None = None
+        # Warm-up: numpy's first SeedSequence/PCG64 costs ~20 ms; pay it before traffic.
+        warm = ChannelRngs.from_seed(seed, "m2s", "warm-up")
+        for profile in self._defaults.values():
+            draw_detailed(profile, ChannelState(), 0, warm)
+
+    # -- lifecycle --------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Declare subscribers, admin endpoints and start the release thread."""
+        if self.recorder is not None:
+            for pair in self.pairs:
+                self._register_pair(pair)
+        self._thread.start()
+        patterns = [keys(p) for p in self.pairs]
+        for direction in DIRECTIONS:
+            callback = self._make_callback(direction)
+            if patterns:
+                for k in patterns:
+                    key = k.m2s_sent if direction == "m2s" else k.s2m_sent
+                    self._declared.append(self.session.declare_subscriber(key, callback))
+            else:
+                key = f"teleop/*/{direction}/sent"
+                self._declared.append(self.session.declare_subscriber(key, callback))
+        self._ack_pub = self.session.declare_publisher(ACK_KEY)
+        self._declared.append(self.session.declare_subscriber(ADMIN_KEY, self._on_admin_put))
+        self._declared.append(self.session.declare_queryable(ADMIN_KEY, self._on_admin_query))
+
+    def stop(self) -> None:
+        """Undeclare everything and stop the release thread (pending messages stay unsent)."""
+        for entity in reversed(self._declared):
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+        self._declared.clear()
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    @property
+    def pending(self) -> int:
+        """Messages held in the delay line."""
+        with self._cond:
+            return len(self._line)
+
+    # -- intake (zenoh callback threads) ----------------------------------------------
+
+    def _make_callback(self, direction: str) -> Callable[[zenoh.Sample], None]:
+        stats = self.stats[direction]
+        line = self._line
+        cond = self._cond
+        clock_ns = self._clock_ns
+        streams = self._streams
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t_in = clock_ns()
+            key = str(sample.key_expr)
+            stream = streams.get(key)
+            if stream is None:
+                stream = self._new_stream(key, direction)
+                if stream is None:
+                    return
+            payload = sample.payload
+            item_meta = (sample.encoding, sample.attachment, sample.timestamp, sample.priority)
+            with cond:
+                res = draw_detailed(stream.profile, stream.state, t_in, stream.rngs)
+                stream.state = res.state
+                seq = stream.next_seq
+                stream.next_seq = seq + 1
+                stats.n_in += 1
+                head = line.next_release_ns()
+                if res.lost:
+                    stats.lost += 1
+                if len(res.release_ns) > 1:
+                    stats.duplicated += len(res.release_ns) - 1
+                for copy, (release_ns, delay_ns) in enumerate(
+                    zip(res.release_ns, res.delay_ns, strict=False)
+                ):
+                    item = (stream, payload, item_meta, t_in, delay_ns, seq, copy)
+                    if not line.push(release_ns, item):
+                        stats.dropped += 1
+                new_head = line.next_release_ns()
+                if new_head is not None and (head is None or new_head < head):
+                    cond.notify()
+            if stream.channels is not None:
+                self._record(stream.channels[0], t_in, payload)
+
+        return on_sample
+
+    def _new_stream(self, key: str, direction: str) -> Stream | None:
+        parts = key.split("/")
+        if len(parts) != 4:
+            return None
+        pair = parts[1]
+        k = keys(pair)
+        rngs = ChannelRngs.from_seed(self.seed, direction, pair)  # outside the lock
+        with self._cond:
+            stream = self._streams.get(key)
+            if stream is not None:
+                return stream
+            stream = Stream(
+                pair=pair,
+                direction=direction,
+                delivered_key=k.m2s_delivered if direction == "m2s" else k.s2m_delivered,
+                rngs=rngs,
+                profile=self._pair_overrides.get((pair, direction), self._defaults[direction]),
+            )
+        if self.recorder is not None:
+            stream.channels = self._register_pair(pair)[direction]
+        # Declared here, not at the first release: a publisher's first put is slow.
+        self._publisher(stream, zenoh.Priority.DATA)
+        with self._cond:
+            self._streams.setdefault(key, stream)
+            stream = self._streams[key]
+        log.info("new stream %s (pair %s, %s)", key, pair, format_spec(stream.profile))
+        self._event("info", f"new stream {key}: {format_spec(stream.profile)}")
+        return stream
+
+    # -- release thread ----------------------------------------------------------------
+
+    def _release_loop(self) -> None:
+        self.timer_slack_ok = set_timer_slack_ns(1)
+        if self.rt_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            except (OSError, AttributeError) as exc:
+                log.warning("cannot use SCHED_FIFO %d: %s", self.rt_priority, exc)
+        cond, line, clock_ns = self._cond, self._line, self._clock_ns
+        while True:
+            with cond:
+                while True:
+                    if self._stop:
+                        return
+                    head = line.next_release_ns()
+                    now = clock_ns()
+                    if head is None:
+                        cond.wait(0.5)
+                    elif head > now:
+                        cond.wait((head - now) * 1e-9)
+                    else:
+                        due = line.pop_due_entries(now)
+                        depth = len(line)
+                        dropped = line.dropped
+                        break
+            for release_ns, item in due:
+                try:
+                    self._publish(release_ns, item, depth, dropped)
+                except Exception:  # keep releasing; count and report once per stream
+                    self._publish_failed(item[0])
+
+    def _publish(self, release_ns: int, item: tuple, depth: int, dropped_total: int) -> None:
+        stream, payload, (encoding, attachment, timestamp, priority), t_in, delay_ns, seq, copy = (
+            item
+        )
+        pub = stream.publishers.get(int(priority)) or self._publisher(stream, priority)
+        t_out = self._clock_ns()
+        stats = self.stats[stream.direction]
+        try:
+            pub.put(payload, encoding=encoding, attachment=attachment, timestamp=timestamp)
+        except zenoh.ZError:
+            with self._cond:
+                stats.publish_errors += 1
+            return
+        lateness = t_out - release_ns
+        with self._cond:
+            stats.add_release(lateness, t_out - t_in)
+        if stream.channels is not None:
+            _, ch_delivered, ch_record = stream.channels
+            self._record(ch_delivered, t_out, payload)
+            rec = RelayRecord(
+                stamp_ns=t_out,
+                t_in_ns=t_in,
+                scheduled_ns=release_ns,
+                drawn_delay_ns=delay_ns,
+                lateness_ns=lateness,
+                direction=_DIRECTION_CODE[stream.direction],
+                relay_seq=seq,
+                queue_depth=depth,
+                dropped_total=dropped_total,
+                duplicated=copy,
+            )
+            self._record(ch_record, t_out, rec.encode(), raw=True)
+
+    def _publisher(self, stream: Stream, priority: zenoh.Priority) -> zenoh.Publisher:
+        pub = self.session.declare_publisher(
+            stream.delivered_key,
+            express=True,
+            congestion_control=self.congestion,
+            priority=priority,
+        )
+        stream.publishers[int(priority)] = pub
+        return pub
+
+    def _publish_failed(self, stream: Stream) -> None:
+        with self._cond:
+            stats = self.stats[stream.direction]
+            stats.publish_errors += 1
+            first = stats.publish_errors == 1
+        if first:
+            log.exception("publishing on %s failed (counted, reported once)", stream.delivered_key)
+
+    # -- recording ------------------------------------------------------------------------
+
+    def _register_pair(self, pair: str) -> dict[str, tuple[int, int, int]]:
+        rec = self.recorder
+        table = topics(pair)
+        k = keys(pair)
+        return {
+            "m2s": (
+                rec.register(k.m2s_sent, table[k.m2s_sent]),
+                rec.register(k.m2s_delivered, table[k.m2s_delivered]),
+                rec.register(k.relay_m2s, RelayRecord),
+            ),
+            "s2m": (
+                rec.register(k.s2m_sent, table[k.s2m_sent]),
+                rec.register(k.s2m_delivered, table[k.s2m_delivered]),
+                rec.register(k.relay_s2m, RelayRecord),
+            ),
+        }
+
+    def _record(self, channel_id: int, t_ns: int, data: Any, raw: bool = False) -> None:
+        try:
+            self.recorder.write(channel_id, t_ns, data if raw else data.to_bytes())
+        except Exception as exc:  # a recording failure must not stop the relay
+            log.debug("recording failed: %s", exc)
+
+    def _event(self, level: str, message: str) -> None:
+        if self.recorder is not None:
+            try:
+                self.recorder.log_event(self._clock_ns(), level, NODE_NAME, message)
+            except Exception as exc:
+                log.debug("recording failed: %s", exc)
+
+    # -- profile changes ----------------------------------------------------------------
+
+    def profiles(self) -> dict[str, Any]:
+        """Current default and per-pair profiles as JSON-able dicts."""
+        with self._cond:
+            return {
+                "defaults": {d: describe(p) for d, p in self._defaults.items()},
+                "pairs": {
+                    f"{pair}/{d}": describe(p) for (pair, d), p in self._pair_overrides.items()
+                },
+            }
+
+    def apply_change(self, request: Any) -> dict[str, Any]:
+        """Apply an admin request (see module docstring).
+
+        Args:
+            request: Decoded JSON object.
+
+        Returns:
+            Acknowledgement: ``{"ok": True, "t_ns": ..., "changes": [...]}``.
+
+        Raises:
+            UserError: Malformed request.
+        """
+        if not isinstance(request, dict):
+            raise UserError("profile request must be a JSON object")
+        unknown = sorted(set(request) - {"direction", "spec", "profile", "pair"})
+        if unknown:
+            raise UserError(f"profile request: unknown key {unknown[0]!r}")
+        direction = request.get("direction", "both")
+        if direction not in ("m2s", "s2m", "both"):
+            raise UserError(f"profile request: bad direction {direction!r}")
+        pair = request.get("pair")
+        if pair is not None:
+            validate_pair(pair)
+        if ("spec" in request) == ("profile" in request):
+            raise UserError("profile request needs exactly one of 'spec' or 'profile'")
+        if "spec" in request:
+            spec = request["spec"]
+            if not isinstance(spec, str):
+                raise UserError("profile request: 'spec' must be a string")
+            m2s, s2m = parse_profile_argument(spec)
+            new = {"m2s": m2s, "s2m": s2m}
+        else:
+            p = profile_from_dict(request["profile"])
+            new = {"m2s": p, "s2m": p}
+        directions = DIRECTIONS if direction == "both" else (direction,)
+        changes = []
+        with self._cond:
+            t_ns = self._clock_ns()
+            for d in directions:
+                profile = new[d]
+                if pair is None:
+                    self._defaults[d] = profile
+                    for key in [k for k in self._pair_overrides if k[1] == d]:
+                        del self._pair_overrides[key]
+                else:
+                    self._pair_overrides[(pair, d)] = profile
+                for stream in self._streams.values():
+                    if stream.direction == d and (pair is None or stream.pair == pair):
+                        stream.profile = profile
+                        stream.state = stream.state.after_profile_change()
+                changes.append({"direction": d, "pair": pair, "profile": describe(profile)})
+        for c in changes:
+            text = f"profile {c['direction']} pair={c['pair'] or '*'}: {c['profile']['spec']}"
+            log.info("%s", text)
+            self._event("info", text)
+        return {"ok": True, "t_ns": t_ns, "changes": changes}
+
+    def _handle_admin(self, payload: bytes | None) -> dict[str, Any]:
+        if not payload:
+            with self._cond:
+                stats = {d: s.summary() for d, s in self.stats.items()}
+                pending = len(self._line)
+            return {"ok": True, "profiles": self.profiles(), "stats": stats, "pending": pending}
+        try:
+            request = json.loads(payload)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise UserError(f"profile request is not JSON: {exc}") from None
+        return self.apply_change(request)
+
+    def _on_admin_query(self, query: zenoh.Query) -> None:
+        with query:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            try:
+                reply = self._handle_admin(payload)
+            except UserError as exc:
+                log.warning("rejected profile request: %s", exc)
+                self._event("warning", f"rejected profile request: {exc}")
+                query.reply_err(str(exc))
+                return
+            query.reply(ADMIN_KEY, json.dumps(_no_nan(reply)))
+
+    def _on_admin_put(self, sample: zenoh.Sample) -> None:
+        try:
+            reply = self._handle_admin(sample.payload.to_bytes())
+        except UserError as exc:
+            log.warning("rejected profile request: %s", exc)
+            self._event("warning", f"rejected profile request: {exc}")
+            reply = {"ok": False, "error": str(exc)}
+        if self._ack_pub is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._ack_pub.put(json.dumps(_no_nan(reply)))
+
+    # -- summary ------------------------------------------------------------------------
+
+    def summary_lines(self) -> list[str]:
+        """One human-readable line per direction."""
+        lines = []
+        with self._cond:
+            pending = len(self._line)
+        for d in DIRECTIONS:
+            s = self.stats[d].summary()
+            lines.append(
+                f"teleop-netem {d}: in={s['in']} out={s['out']} lost={s['lost']} "
+                f"dropped={s['dropped']} duplicated={s['duplicated']} "
+                f"errors={s['publish_errors']} | lateness p50={_us(s['lateness_p50_s'])} "
+                f"p99={_us(s['lateness_p99_s'])} max={_us(s['lateness_max_s'])} | "
+                f"delay mean={_ms(s['delay_mean_s'])} std={_ms(s['delay_std_s'])} "
+                f"(profile {format_spec(self._defaults[d])})"
+            )
+        lines.append(f"teleop-netem: {pending} messages still held at exit")
+        return lines
+
+
+def _us(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x * 1e6:.1f}us"
+
+
+def _ms(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x * 1e3:.3f}ms"
+
+
+def _no_nan(obj: Any) -> Any:
+    """Replace NaN (no data) by None so the result is strict JSON."""
+    if isinstance(obj, float) and math.isnan(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _no_nan(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_no_nan(v) for v in obj]
+    return obj
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose errors are one line: ``error: ...`` and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UserError(message)
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _nonneg_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("expected a positive integer, got 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Parser of ``teleop-netem`` (run mode)."""
+    p = _Parser(
+        prog="teleop-netem",
+        description="Zenoh router that delays teleop traffic per direction "
+        "(subcommand 'set' changes a running relay's profile).",
+    )
+    p.add_argument("--listen", default=DEFAULT_LISTEN, help="endpoint, default %(default)s")
+    p.add_argument(
+        "--delay",
+        default=DEFAULT_SPEC,
+        help="profile of both directions: SPEC or FILE.toml (default %(default)s)",
+    )
+    p.add_argument("--delay-m2s", help="master->slave profile (SPEC or FILE.toml)")
+    p.add_argument("--delay-s2m", help="slave->master profile (SPEC or FILE.toml)")
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="run seed (default 0)")
+    p.add_argument("--pair", action="append", default=[], help="station pair to serve (repeatable)")
+    p.add_argument("--record", help="MCAP file recording all traffic and relay timing")
+    p.add_argument(
+        "--capacity",
+        type=_positive_int,
+        default=DEFAULT_CAPACITY,
+        help="messages held at most (drop-newest beyond; default %(default)s)",
+    )
+    p.add_argument(
+        "--record-queue",
+        type=_positive_int,
+        default=1_000_000,
+        help="recorder backlog bound [messages] (default %(default)s)",
+    )
+    p.add_argument(
+        "--congestion",
+        choices=("drop", "block"),
+        default="drop",
+        help="zenoh congestion control of the republishers (default drop)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=_nonneg_int,
+        default=0,
+        help="SCHED_FIFO priority for the release thread (needs CAP_SYS_NICE; 0 = off)",
+    )
+    p.add_argument(
+        "--switch-interval-s",
+        type=_positive_float,
+        default=0.0005,
+        help="Python GIL switch interval [s] (default %(default)s; CPython's is 0.005)",
+    )
+    p.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    return p
+
+
+def build_set_parser() -> argparse.ArgumentParser:
+    """Parser of ``teleop-netem set``."""
+    p = _Parser(prog="teleop-netem set", description="Change a running relay's profile.")
+    p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint")
+    p.add_argument("--pair", help="only this station pair (default: all pairs)")
+    p.add_argument("--direction", choices=("m2s", "s2m", "both"), default="both")
+    p.add_argument("--delay", required=True, help="SPEC or FILE.toml")
+    p.add_argument("--timeout-s", type=float, default=5.0, help="reply timeout [s]")
+    p.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    return p
+
+
+def _resolve_profiles(args: argparse.Namespace) -> dict[str, ChannelProfile]:
+    m2s, s2m = parse_profile_argument(args.delay)
+    if args.delay_m2s is not None:
+        m2s = parse_profile_argument(args.delay_m2s)[0]
+    if args.delay_s2m is not None:
+        s2m = parse_profile_argument(args.delay_s2m)[1]
+    return {"m2s": m2s, "s2m": s2m}
+
+
+def zenoh_config(
+    mode: str, *, listen: str | None = None, connect: str | None = None, path: str | None = None
+) -> zenoh.Config:
+    """Zenoh config of the relay (router) or of a client, multicast scouting off.
+
+    Args:
+        mode: ``"router"`` or ``"client"``.
+        listen: Endpoint to listen on.
+        connect: Endpoint to connect to.
+        path: Optional JSON5 file loaded first.
+    """
+    try:
+        conf = zenoh.Config.from_file(path) if path else zenoh.Config()
+    except (zenoh.ZError, OSError) as exc:
+        raise UserError(f"cannot load zenoh config {path!r}: {exc}") from None
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    else:
+        conf.insert_json5("listen/endpoints", "[]")
+    if connect is not None:
+        conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    # Express puts need a TX batch each; 16 instead of 2 avoids drops under short stalls.
+    for prio in ("real_time", "interactive_high", "interactive_low", "data_high", "data"):
+        conf.insert_json5(f"transport/link/tx/queue/size/{prio}", "16")
+    return conf
+
+
+def _run(args: argparse.Namespace) -> int:
+    listen = validate_endpoint(args.listen)
+    # The release thread must get the GIL quickly when its deadline fires; the default
+    # 5 ms switch interval bounds how long another Python thread may keep it.
+    sys.setswitchinterval(args.switch_interval_s)
+    profiles = _resolve_profiles(args)
+    for pair in args.pair:
+        validate_pair(pair)
+    conf = zenoh_config("router", listen=listen, path=args.zenoh_config)
+    recorder = None
+    if args.record:
+        from common.recorder import ThreadedRecorder
+
+        metadata = {
+            "netem": {
+                "listen": listen,
+                "seed": str(args.seed),
+                "pairs": ",".join(args.pair) or "*",
+                "m2s": json.dumps(describe(profiles["m2s"])),
+                "s2m": json.dumps(describe(profiles["s2m"])),
+            }
+        }
+        recorder = ThreadedRecorder(args.record, metadata=metadata, max_queue=args.record_queue)
+    stop = threading.Event()
+    restore = _install_signals(stop)
+    relay = None
+    try:
+        relay = _serve(args, listen, profiles, conf, recorder, stop)
+    finally:
+        restore()
+        if relay is not None:
+            for line in relay.summary_lines():
+                print(line, flush=True)
+            if not relay.timer_slack_ok:
+                log.warning("timer slack could not be set (release timing may be coarser)")
+        rc = _close_recorder(recorder, relay, args.record)
+    return rc if relay is not None else 1
+
+
+def _serve(
+    args: argparse.Namespace,
+    listen: str,
+    profiles: dict[str, ChannelProfile],
+    conf: zenoh.Config,
+    recorder: Any,
+    stop: threading.Event,
+) -> Relay | None:
+    """Open the router, run the relay until ``stop`` is set; None if the router failed."""
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"error: cannot open zenoh router on {listen}: {exc}", file=sys.stderr)
+        return None
+    relay = None
+    try:
+        congestion = (
+            zenoh.CongestionControl.BLOCK
+            if args.congestion == "block"
+            else zenoh.CongestionControl.DROP
+        )
+        relay = Relay(
+            session,
+            profiles,
+            seed=args.seed,
+            pairs=args.pair,
+            capacity=args.capacity,
+            recorder=recorder,
+            congestion=congestion,
+            rt_priority=args.rt_priority,
+        )
+        relay.start()
+        if recorder is not None:
+            recorder.flush()
+        log.info(
+            "listening on %s (seed %d, pairs %s) m2s %s, s2m %s",
+            listen,
+            args.seed,
+            ",".join(args.pair) or "*",
+            format_spec(profiles["m2s"]),
+            format_spec(profiles["s2m"]),
+        )
+        relay._event("info", f"relay started on {listen}")
+        while not stop.wait(0.5):
+            pass
+    finally:
+        if relay is not None:
+            relay.stop()
+        session.close()
+    return relay
+
+
+def _close_recorder(recorder: Any, relay: Relay | None, path: str | None) -> int:
+    if recorder is None:
+        return 0
+    if relay is not None:
+        summary = {d: json.dumps(_no_nan(s.summary())) for d, s in relay.stats.items()}
+        try:
+            recorder.add_metadata("netem_summary", summary)
+        except Exception as exc:
+            log.warning("could not write summary metadata: %s", exc)
+    try:
+        recorder.close()
+    except Exception as exc:
+        print(f"error: recording {path}: {exc}", file=sys.stderr)
+        return 1
+    stats = recorder.stats()
+    log.info(
+        "recorded %d messages to %s (%d dropped)",
+        stats.messages_written,
+        path,
+        stats.messages_dropped,
+    )
+    return 0
+
+
+def _install_signals(stop: threading.Event) -> Callable[[], None]:
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {}
+    for s in (signal.SIGINT, signal.SIGTERM):
+        previous[s] = signal.signal(s, lambda *_: stop.set())
+
+    def restore() -> None:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+def _set(args: argparse.Namespace) -> int:
+    connect = validate_endpoint(args.connect)
+    if args.pair is not None:
+        validate_pair(args.pair)
+    if not args.timeout_s > 0:
+        raise UserError(f"--timeout-s must be > 0, got {args.timeout_s}")
+    m2s, s2m = parse_profile_argument(args.delay)  # validate locally first
+    if args.delay.strip().lower().endswith(".toml"):
+        # the relay may not see this file: send the parsed profiles
+        dirs = DIRECTIONS if args.direction == "both" else (args.direction,)
+        requests = [{"direction": d, "profile": describe(m2s if d == "m2s" else s2m)} for d in dirs]
+    else:
+        requests = [{"direction": args.direction, "spec": args.delay}]
+    for r in requests:
+        if args.pair is not None:
+            r["pair"] = args.pair
+    conf = zenoh_config("client", connect=connect, path=args.zenoh_config)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"error: cannot connect to relay at {connect}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        for request in requests:
+            got = False
+            replies = session.get(ADMIN_KEY, payload=json.dumps(request), timeout=args.timeout_s)
+            for reply in replies:
+                got = True
+                if reply.ok is None:
+                    reason = reply.err.payload.to_string()
+                    print(f"error: relay rejected the profile: {reason}", file=sys.stderr)
+                    return 2
+                ack = json.loads(reply.ok.payload.to_string())
+                for c in ack.get("changes", []):
+                    print(f"set {c['direction']} pair={c['pair'] or '*'}: {c['profile']['spec']}")
+            if not got:
+                print(
+                    f"error: no relay answered on {connect} within {args.timeout_s} s",
+                    file=sys.stderr,
+                )
+                return 1
+    finally:
+        session.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``teleop-netem``.
+
+    Args:
+        argv: Arguments without the program name (default ``sys.argv[1:]``).
+
+    Returns:
+        Exit status: 0 ok, 1 runtime failure, 2 bad input.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if argv and argv[0] == "set":
+            args = build_set_parser().parse_args(argv[1:])
+            return _set(args)
+        if argv and argv[0] == "run":
+            argv = argv[1:]
+        args = build_parser().parse_args(argv)
+        logging.basicConfig(
+            stream=sys.stderr,
+            level=getattr(logging, args.log_level.upper()),
+            format="teleop-netem: %(message)s",
+        )
+        zenoh.init_log_from_env_or("error")
+        return _run(args)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,446 @@
+"""Relay tests: real zenoh on loopback, relay in a subprocess, unique ports per test."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.channel import parse_delay_spec
+from common.errors import UserError
+from common.logread import decode_record, iter_records, read_metadata
+from netem.probe import Receiver, client_session, free_port, paced_publish, relay
+from netem.relay import ACK_KEY, ADMIN_KEY, Relay, main, validate_endpoint
+
+
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def wait_until(pred, timeout_s=5.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+def summary_line(stdout: str, direction: str) -> str:
+    lines = [ln for ln in stdout.splitlines() if ln.startswith(f"teleop-netem {direction}:")]
+    assert len(lines) == 1, stdout
+    return lines[0]
+
+
+def field(line: str, name: str) -> int:
+    return int(line.split(f"{name}=")[1].split()[0])
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+@pytest.mark.parametrize(
+    ("spec", "mean_s", "std_s"),
+    [("constant:0.05", 0.05, 0.0), ("gaussian:0.5,0.025", 0.5, 0.025)],
+)
+def test_end_to_end_1khz(spec, mean_s, std_s):
+    ep = endpoint()
+    n = 3000
+    with relay(["--listen", ep, "--delay", spec, "--seed", "1"]) as r:
+        with client_session(ep) as s:
+            rx = Receiver(s, "teleop/t1/m2s/delivered")
+            pub = s.declare_publisher("teleop/t1/m2s/sent", express=True)
+            time.sleep(0.2)
+            paced_publish([pub], n, 1000.0)
+            assert wait_until(lambda: len(rx.got) >= n, mean_s + 6 * std_s + 2.0)
+            time.sleep(0.05)
+        rc = r.stop()
+    assert rc == 0
+    assert sorted(seq for seq, _, _ in rx.got) == list(range(n))  # every message, once
+    d = np.array(rx.delays_s())
+    assert abs(d.mean() - mean_s) < 0.002
+    if std_s:
+        assert abs(d.std() / std_s - 1.0) < 0.10
+    else:
+        # sigma of a constant profile is pure transport jitter: check it robustly (IQR),
+        # a single VM stall of tens of ms must not fail the test
+        q25, q50, q75, q99 = np.percentile(d, [25, 50, 75, 99])
+        assert (q75 - q25) / 1.349 < 0.001
+        assert abs(q50 - mean_s) < 0.001
+        assert q99 - mean_s < 0.005
+    line = summary_line(r.stdout, "m2s")
+    assert field(line, "in") == n
+    assert field(line, "out") == n
+    assert field(line, "dropped") == 0
+    assert "teleop-netem s2m: in=0" in r.stdout
+
+
+def test_both_directions_two_pairs_and_payload_unchanged():
+    ep = endpoint()
+    args = ["--listen", ep, "--delay-m2s", "constant:0.02", "--delay-s2m", "constant:0.04"]
+    with relay(args), client_session(ep) as s:
+        got: dict[str, list] = {}
+
+        def cb(sample):
+            got.setdefault(str(sample.key_expr), []).append(
+                (
+                    sample.payload.to_bytes(),
+                    sample.attachment.to_bytes() if sample.attachment else None,
+                    str(sample.encoding),
+                    time.monotonic_ns(),
+                )
+            )
+
+        subs = [
+            s.declare_subscriber(f"teleop/{p}/{d}/delivered", cb)
+            for p in ("a", "b")
+            for d in ("m2s", "s2m")
+        ]
+        undelayed = []
+        subs.append(s.declare_subscriber("teleop/a/m2s/sent", lambda x: undelayed.append(1)))
+        time.sleep(0.2)
+        t_sent = {}
+        for p in ("a", "b"):
+            for d in ("m2s", "s2m"):
+                key = f"teleop/{p}/{d}/sent"
+                t_sent[key] = time.monotonic_ns()
+                s.put(
+                    key,
+                    bytes(range(256)) * 3,
+                    attachment=b"att-" + key.encode(),
+                    encoding=zenoh.Encoding.APPLICATION_CDR,
+                )
+        assert wait_until(lambda: sum(len(v) for v in got.values()) >= 4, 3.0)
+        del subs
+    for p in ("a", "b"):
+        for d, delay in (("m2s", 0.02), ("s2m", 0.04)):
+            key = f"teleop/{p}/{d}/delivered"
+            ((payload, att, enc, t_rx),) = got[key]
+            assert payload == bytes(range(256)) * 3
+            assert att == b"att-" + f"teleop/{p}/{d}/sent".encode()
+            assert enc == str(zenoh.Encoding.APPLICATION_CDR)
+            lag = (t_rx - t_sent[f"teleop/{p}/{d}/sent"]) * 1e-9
+            assert delay <= lag < delay + 0.01
+
+
+def test_pair_filter_ignores_other_pairs():
+    ep = endpoint()
+    with relay(["--listen", ep, "--delay", "constant:0.01", "--pair", "x"]) as r:
+        with client_session(ep) as s:
+            rx_x = Receiver(s, "teleop/x/m2s/delivered")
+            rx_y = Receiver(s, "teleop/y/m2s/delivered")
+            time.sleep(0.2)
+            px = s.declare_publisher("teleop/x/m2s/sent")
+            py = s.declare_publisher("teleop/y/m2s/sent")
+            paced_publish([px, py], 50, 500.0)
+            assert wait_until(lambda: len(rx_x.got) == 50, 3.0)
+            time.sleep(0.1)
+            assert rx_y.got == []
+        r.stop()
+    assert field(summary_line(r.stdout, "m2s"), "in") == 50
+
+
+# ----------------------------------------------------------------------------- profile change
+
+
+def _delays_by_send_time(rx):
+    arr = np.array(sorted((t0, t - t0) for _, t0, t in rx.got), dtype=np.int64)
+    return arr[:, 0], arr[:, 1] * 1e-9
+
+
+def test_runtime_profile_change_within_10ms_via_query():
+    ep = endpoint()
+    with relay(["--listen", ep, "--delay", "constant:0.05"]), client_session(ep) as s:
+        rx = Receiver(s, "teleop/t1/m2s/delivered")
+        pub = s.declare_publisher("teleop/t1/m2s/sent", express=True)
+        time.sleep(0.2)
+        marks = {}
+
+        def change(k):
+            if k == 500:
+                marks["t0"] = time.monotonic_ns()
+                req = json.dumps({"direction": "both", "spec": "constant:0.2"})
+                replies = list(s.get(ADMIN_KEY, payload=req, timeout=2.0))
+                marks["t1"] = time.monotonic_ns()
+                marks["reply"] = json.loads(replies[0].ok.payload.to_string())
+
+        paced_publish([pub], 1000, 1000.0, on_step=change)
+        assert wait_until(lambda: len(rx.got) >= 1000, 3.0)
+    assert marks["reply"]["ok"]
+    assert [c["profile"]["spec"] for c in marks["reply"]["changes"]] == ["constant:0.2"] * 2
+    assert (marks["t1"] - marks["t0"]) * 1e-9 < 0.010  # acknowledged within 10 ms
+    t_send, d = _delays_by_send_time(rx)
+    after = t_send > marks["t1"]
+    before = t_send < marks["t0"]
+    assert np.all(np.abs(d[after] - 0.2) < 0.005)
+    assert np.all(np.abs(d[before] - 0.05) < 0.005)
+    # the first message with the new delay was sent within 10 ms of the request
+    first_new = t_send[np.abs(d - 0.2) < 0.005].min()
+    assert (first_new - marks["t0"]) * 1e-9 < 0.010
+
+
+def test_set_cli_and_admin_put_with_ack():
+    ep = endpoint()
+    with relay(["--listen", ep, "--delay", "constant:0.05"]) as r:
+        exe = shutil.which("teleop-netem")
+        cmd = [exe] if exe else [sys.executable, "-m", "netem.relay"]
+        out = subprocess.run(
+            [
+                *cmd,
+                "set",
+                "--connect",
+                ep,
+                "--pair",
+                "t1",
+                "--direction",
+                "m2s",
+                "--delay",
+                "gaussian:0.1,0.01;ordering=fifo",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert out.returncode == 0, out.stderr
+        assert "set m2s pair=t1: gaussian:0.1,0.01;ordering=fifo" in out.stdout
+        bad = subprocess.run(
+            [*cmd, "set", "--connect", ep, "--delay", "gaussian:0.1"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert bad.returncode == 2
+        assert bad.stderr.count("\n") == 1
+        assert "expected gaussian:MEAN_S,STD_S" in bad.stderr
+        with client_session(ep) as s:
+            acks = []
+            s.declare_subscriber(ACK_KEY, lambda x: acks.append(json.loads(x.payload.to_string())))
+            time.sleep(0.2)
+            s.put(ADMIN_KEY, json.dumps({"direction": "s2m", "spec": "uniform:0.01,0.02"}))
+            s.put(ADMIN_KEY, json.dumps({"direction": "sideways", "spec": "constant:0"}))
+            assert wait_until(lambda: len(acks) >= 2, 3.0)
+            status = json.loads(next(iter(s.get(ADMIN_KEY, timeout=2.0))).ok.payload.to_string())
+        r.stop()
+    assert acks[0]["ok"]
+    assert acks[0]["changes"][0]["profile"]["spec"] == "uniform:0.01,0.02"
+    assert not acks[1]["ok"]
+    assert "bad direction" in acks[1]["error"]
+    assert status["profiles"]["defaults"]["s2m"]["spec"] == "uniform:0.01,0.02"
+    assert status["profiles"]["pairs"]["t1/m2s"]["spec"] == "gaussian:0.1,0.01;ordering=fifo"
+    log = "\n".join(r.stderr_lines)
+    assert "profile m2s pair=t1: gaussian:0.1,0.01;ordering=fifo" in log
+    assert "profile s2m pair=*: uniform:0.01,0.02" in log
+
+
+# ----------------------------------------------------------------------------- recording
+
+
+def test_record_mcap_and_sigterm_summary(tmp_path):
+    ep = endpoint()
+    path = tmp_path / "relay.mcap"
+    n = 300
+    with relay(["--listen", ep, "--delay", "gaussian:0.05,0.005", "--record", str(path)]) as r:
+        with client_session(ep) as s:
+            rx = Receiver(s, "teleop/p1/s2m/delivered")
+            pub = s.declare_publisher("teleop/p1/s2m/sent")
+            time.sleep(0.2)
+            paced_publish([pub], n, 1000.0)
+            list(s.get(ADMIN_KEY, payload=json.dumps({"spec": "constant:0.01"}), timeout=2.0))
+            assert wait_until(lambda: len(rx.got) >= n, 3.0)
+        rc = r.stop(signal.SIGTERM)
+    assert rc == 0
+    line = summary_line(r.stdout, "s2m")
+    assert field(line, "in") == n
+    assert field(line, "out") == n
+    assert "lateness p50=" in line
+    assert "delay mean=" in line
+    by_topic: dict[str, list] = {}
+    recs = iter_records(path)
+    for rec in recs:
+        by_topic.setdefault(rec.topic, []).append(rec)
+    assert recs.status.finalized
+    assert len(by_topic["teleop/p1/s2m/sent"]) == n
+    assert len(by_topic["teleop/p1/s2m/delivered"]) == n
+    relay_recs = [
+        decode_record(x.topic, x.data, x.schema_name) for x in by_topic["teleop/p1/relay/s2m"]
+    ]
+    assert len(relay_recs) == n
+    sent_payloads = sorted(x.data for x in by_topic["teleop/p1/s2m/sent"])
+    assert sorted(x.data for x in by_topic["teleop/p1/s2m/delivered"]) == sent_payloads
+    for rr in relay_recs:
+        assert rr.direction == 1
+        assert rr.scheduled_ns == rr.t_in_ns + rr.drawn_delay_ns
+        assert rr.lateness_ns == rr.stamp_ns - rr.scheduled_ns
+        assert 0 <= rr.lateness_ns < 50_000_000
+    drawn = np.array([rr.drawn_delay_ns for rr in relay_recs]) * 1e-9
+    assert abs(drawn.mean() - 0.05) < 0.002
+    events = [json.loads(x.data)["message"] for x in by_topic["/log"]]
+    assert any("profile m2s pair=*: constant:0.01" in e for e in events)
+    meta = read_metadata(path)
+    assert json.loads(meta["netem"]["s2m"])["spec"] == "gaussian:0.05,0.005"
+    assert json.loads(meta["netem_summary"]["s2m"])["out"] == n
+
+
+# ----------------------------------------------------------------------------- robustness
+
+
+def test_relay_survives_slow_consumer():
+    ep = endpoint()
+    n = 2000
+    with relay(["--listen", ep, "--delay", "constant:0.05"]) as r:
+        with client_session(ep) as fast, client_session(ep) as slow:
+            rx = Receiver(fast, "teleop/a/m2s/delivered")
+            rx_slow = Receiver(slow, "teleop/b/m2s/delivered", sleep_s=0.02)
+            pa = fast.declare_publisher("teleop/a/m2s/sent", express=True)
+            pb = fast.declare_publisher("teleop/b/m2s/sent", express=True)
+            time.sleep(0.2)
+            paced_publish([pa, pb], n, 1000.0)
+            assert wait_until(lambda: len(rx.got) >= n, 3.0)
+            status = json.loads(next(iter(fast.get(ADMIN_KEY, timeout=2.0))).ok.payload.to_string())
+            assert r.proc.poll() is None
+        rc = r.stop()
+    assert rc == 0
+    assert len(rx_slow.got) < n  # the slow one really was slow
+    d = np.array(rx.delays_s())
+    assert abs(np.median(d) - 0.05) < 0.002
+    assert status["stats"]["m2s"]["in"] == 2 * n
+    assert status["stats"]["m2s"]["lateness_p99_s"] < 0.005
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["--listen", "127.0.0.1:7447"], "bad endpoint '127.0.0.1:7447'"),
+        (["--listen", "tcp/127.0.0.1"], "bad endpoint"),
+        (["--listen", "http/127.0.0.1:80"], "bad endpoint"),
+        (["--listen", "tcp/127.0.0.1:70000"], "port must be in 0..65535"),
+        (["--delay", "gaussian:0.5"], "expected gaussian:MEAN_S,STD_S"),
+        (["--delay-m2s", "gaussian:0.5,-1"], "std_s must be >= 0"),
+        (["--delay-s2m", "trace:/nonexistent.csv"], "not found"),
+        (["--delay", "/nonexistent/p.toml"], "not found"),
+        (["--seed", "-3"], "non-negative integer"),
+        (["--pair", "a/b"], "must not contain /"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+        (["--capacity", "0"], "positive integer"),
+        (["set", "--delay", "constant:0", "--connect", "nowhere"], "bad endpoint"),
+        (["set", "--connect", "tcp/127.0.0.1:1"], "required: --delay"),
+        (["set", "--delay", "constant:0", "--direction", "up"], "invalid choice"),
+    ],
+)
+def test_bad_input_exit_2_one_line(argv, fragment, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ")
+    assert err.count("\n") == 1
+    assert fragment in err
+
+
+def test_bad_flag_via_console_script():
+    exe = shutil.which("teleop-netem")
+    cmd = [exe] if exe else [sys.executable, "-m", "netem.relay"]
+    out = subprocess.run([*cmd, "--listen", "bogus"], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        "error: bad endpoint 'bogus': expected tcp/HOST:PORT, udp/HOST:PORT, tls/HOST:PORT "
+        "or quic/HOST:PORT"
+    ]
+
+
+def test_validate_endpoint_accepts_forms():
+    for ep in (
+        "tcp/127.0.0.1:7447",
+        "udp/0.0.0.0:7447",
+        "tls/relay.example:7447",
+        "tcp/[::1]:7447",
+        "tcp/localhost:0#iface=lo",
+        "quic/10.0.0.1:7447",
+    ):
+        assert validate_endpoint(ep) == ep
+    with pytest.raises(UserError):
+        validate_endpoint("tcp/-bad-:1")
+
+
+# ----------------------------------------------------------------------------- in process
+
+
+class FakePublisher:
+    def __init__(self, key, log):
+        self.key, self.log = key, log
+
+    def put(self, payload, **kw):
+        self.log.append((self.key, payload, kw, time.monotonic_ns()))
+
+
+class FakeSession:
+    def __init__(self):
+        self.log = []
+
+    def declare_publisher(self, key, **kw):
+        return FakePublisher(key, self.log)
+
+
+class FakeSample:
+    def __init__(self, key, payload):
+        self.key_expr = key
+        self.payload = payload
+        self.encoding = None
+        self.attachment = None
+        self.timestamp = None
+        self.priority = zenoh.Priority.DATA
+
+
+def test_relay_core_with_fake_session_capacity_and_overrides():
+    sess = FakeSession()
+    prof = parse_delay_spec("constant:0.02")
+    r = Relay(sess, {"m2s": prof, "s2m": prof}, capacity=6)
+    r._thread.start()
+    try:
+        cb = r._make_callback("m2s")
+        for k in range(5):
+            cb(FakeSample("teleop/q/m2s/sent", k))
+        ack = r.apply_change({"direction": "m2s", "pair": "q", "spec": "constant:0.001"})
+        assert ack["changes"][0]["pair"] == "q"
+        cb(FakeSample("teleop/q/m2s/sent", 99))
+        cb(FakeSample("teleop/q/m2s/sent", 100))  # delay line full: dropped, counted
+        assert r.stats["m2s"].dropped == 1
+        assert wait_until(lambda: len(sess.log) == 6, 2.0)
+    finally:
+        r.stop()
+    # the message after the change overtakes the five held at 20 ms (independent ordering)
+    assert [entry[1] for entry in sess.log] == [99, 0, 1, 2, 3, 4]
+    assert all(entry[0] == "teleop/q/m2s/delivered" for entry in sess.log)
+    assert all(entry[2]["encoding"] is None for entry in sess.log)
+    s = r.stats["m2s"].summary()
+    assert s["in"] == 7
+    assert s["out"] == 6
+    assert s["dropped"] == 1
+    assert s["lateness_p99_s"] < 0.005
+    with pytest.raises(UserError):
+        r.apply_change({"direction": "both"})
+    with pytest.raises(UserError):
+        r.apply_change({"spec": "constant:0", "colour": 1})
+
+
+def test_release_thread_does_not_busy_wait():
+    sess = FakeSession()
+    prof = parse_delay_spec("constant:0.3")
+    r = Relay(sess, {"m2s": prof, "s2m": prof})
+    r._thread.start()
+    try:
+        cb = r._make_callback("m2s")
+        cb(FakeSample("teleop/q/m2s/sent", 1))
+        t0 = time.process_time()
+        time.sleep(0.25)
+        used = time.process_time() - t0
+        assert used < 0.05  # waiting on the Condition, not spinning
+        assert wait_until(lambda: len(sess.log) == 1, 1.0)
+    finally:
+        r.stop()
+    assert not r._thread.is_alive()
