@@ -1,0 +1,288 @@
+"""Shell pieces shared by the two stations: CLI flags, zenoh client, deadline loop, reports.
+
+Lives in ``slave_station`` because shells may not add to ``common/`` (the functional core);
+``master_station`` imports it. Nothing here computes control: see :mod:`common.core`.
+
+* :func:`client_config`: zenoh **client** of the relay (``teleop-netem`` is the router),
+  multicast scouting off, ``connect/timeout_ms: -1`` with retry, so the stations and the
+  relay can start in any order (``../shared/reference/zenoh.md`` §1.1, §1.2).
+* :class:`DeadlineLoop`: absolute-deadline period on ``time.monotonic_ns()``; sleeps to
+  the deadline with 1 ns timer slack (``prctl(PR_SET_TIMERSLACK, 1)``), records every
+  period's error in a preallocated array and reports once at exit.
+* :class:`Reporter`: the loop hands rare human messages (first rejection of a reason) to
+  this thread, so nothing is printed from the 1 kHz loop itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import array
+import json
+import os
+import queue
+import secrets
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+import numpy as np
+import zenoh
+
+from common.errors import UserError
+from netem.relay import DEFAULT_LISTEN, set_timer_slack_ns, validate_endpoint, zenoh_config
+
+NS_PER_S = 1_000_000_000
+# A period whose length differs from nominal by more than this is "outside tolerance". [ns]
+TOLERANCE_NS = 500_000
+# Late by more than this: give up catching up and restart the schedule from now. [ns]
+RESCHEDULE_NS = 50_000_000
+# GIL switch interval while a loop runs: a waking loop waits at most this long for the GIL
+# held by the recorder or a zenoh callback thread (CPython's default is 5 ms). [s]
+GIL_SWITCH_S = 0.0001
+# Messages the recorder thread writes per GIL hold (~5 us each). [-]
+RECORDER_BATCH = 8
+
+
+class StationParser(argparse.ArgumentParser):
+    """ArgumentParser whose errors raise :class:`UserError` (one line, exit status 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Turn argparse's usage error into a one-line :class:`UserError`."""
+        raise UserError(message)
+
+
+def positive_float(text: str) -> float:
+    """Argparse type: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    """Argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
+def add_station_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags both stations share (``--connect``, ``--pair``, ``--config``, ``--set`` ...)."""
+    p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint (default %(default)s)")
+    p.add_argument("--pair", default="default", help="station pair name (default %(default)s)")
+    p.add_argument("--robot", choices=("pantograph", "scara"), help="robot (default: config)")
+    p.add_argument("--record", required=True, help="MCAP file of all traffic and state")
+    p.add_argument("--config", help="TOML configuration file")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="configuration override (repeatable)",
+    )
+    p.add_argument("--rate-hz", type=positive_float, help="loop rate [Hz] (default: config)")
+    p.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE; 0 = off, default)",
+    )
+
+
+def client_config(endpoint: str, path: str | None = None) -> zenoh.Config:
+    """Zenoh client config for a station: connect to the relay, wait for it forever.
+
+    Args:
+        endpoint: Relay endpoint, e.g. ``tcp/127.0.0.1:7447``.
+        path: Optional zenoh JSON5 file loaded first (TLS, credentials).
+
+    Raises:
+        UserError: Bad endpoint or config file.
+    """
+    validate_endpoint(endpoint)
+    conf = zenoh_config("client", connect=endpoint, path=path)
+    conf.insert_json5("connect/timeout_ms", "-1")
+    conf.insert_json5(
+        "connect/retry",
+        json.dumps({"period_init_ms": 200, "period_max_ms": 500, "period_increase_factor": 2}),
+    )
+    # Announce a short lease so the relay notices a vanished station within ~1 s.
+    conf.insert_json5("transport/link/tx/lease", "1000")
+    return conf
+
+
+def open_session(
+    conf: zenoh.Config, stop: threading.Event, on_wait: Callable[[], None]
+) -> zenoh.Session | None:
+    """Open the zenoh session in a helper thread, so a signal can still stop the wait.
+
+    Args:
+        conf: Client configuration (blocks until the relay answers).
+        stop: Set by the signal handler.
+        on_wait: Called once if the relay did not answer within 0.5 s.
+
+    Returns:
+        The session, or None if ``stop`` was set first.
+    """
+    box: dict[str, Any] = {}
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            box["session"] = zenoh.open(conf)
+        except Exception as exc:  # reported by the caller
+            box["error"] = exc
+        done.set()
+
+    threading.Thread(target=run, name="zenoh-open", daemon=True).start()
+    if not done.wait(0.5):
+        on_wait()
+        while not done.wait(0.1):
+            if stop.is_set():
+                return None
+    if "error" in box:
+        raise box["error"]
+    return box["session"]
+
+
+def set_realtime(priority: int) -> str:
+    """Put the calling thread under SCHED_FIFO ``priority`` (0: leave it); '' or why not."""
+    if priority <= 0:
+        return ""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as exc:
+        return f"cannot use SCHED_FIFO {priority}: {exc}"
+    return ""
+
+
+def random_epoch() -> int:
+    """A random non-zero 63-bit run id (tells a restarted station apart)."""
+    return secrets.randbits(63) or 1
+
+
+class Reporter:
+    """A thread printing rare messages handed over by a real-time loop (never blocks it)."""
+
+    def __init__(self, prefix: str) -> None:
+        self._prefix = prefix
+        self._queue: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="reporter", daemon=True)
+        self._thread.start()
+
+    def say(self, message: str) -> None:
+        """Enqueue one line for stderr."""
+        self._queue.put(message)
+
+    def close(self) -> None:
+        """Print the backlog and stop."""
+        self._queue.put(None)
+        self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        while True:
+            msg = self._queue.get()
+            if msg is None:
+                return
+            print(f"{self._prefix}: {msg}", file=sys.stderr, flush=True)
+
+
+class DeadlineLoop:
+    """Fixed-rate loop on absolute deadlines of ``time.monotonic_ns()``.
+
+    Period k starts at ``t0 + k * period`` (sleeping with 1 ns timer slack); a late period
+    starts at once, and the schedule catches up unless it is more than
+    :data:`RESCHEDULE_NS` behind, then it restarts from now (counted).
+
+    Args:
+        period_ns: Nominal period. [ns]
+        capacity: Periods whose error is stored for the summary (later ones only counted).
+    """
+
+    def __init__(self, period_ns: int, capacity: int = 4_000_000) -> None:
+        self.period_ns = int(period_ns)
+        self.timer_slack_ok = set_timer_slack_ns(1)
+        self._errors = array.array("q", bytes(8 * capacity))
+        self._late = array.array("q", bytes(8 * capacity))
+        self._capacity = capacity
+        self.n = 0  # periods started
+        self.reschedules = 0
+        self._deadline = 0
+        self._prev = 0
+
+    def start(self) -> int:
+        """Start the schedule now; returns the first period's start time. [ns]"""
+        now = time.monotonic_ns()
+        self._deadline = now + self.period_ns
+        self._prev = now
+        self.n = 1
+        return now
+
+    def wait(self) -> tuple[int, int]:
+        """Sleep to the next deadline.
+
+        Returns:
+            (start time of the new period [ns], its lateness after the deadline [ns]).
+        """
+        d = self._deadline
+        now = time.monotonic_ns()
+        if d > now:
+            time.sleep((d - now) * 1e-9)
+            now = time.monotonic_ns()
+        late = now - d
+        i = self.n - 1
+        if i < self._capacity:
+            self._errors[i] = now - self._prev - self.period_ns
+            self._late[i] = late
+        self.n += 1
+        self._prev = now
+        if late > RESCHEDULE_NS:
+            self.reschedules += 1
+            self._deadline = now + self.period_ns
+        else:
+            self._deadline = d + self.period_ns
+        return now, late
+
+    def summary(self) -> dict[str, Any]:
+        """Period error figures: ``periods``, ``p50/p99/max_abs_error_s``, ``within_fraction``."""
+        m = min(self.n - 1, self._capacity)
+        err = np.frombuffer(self._errors, dtype=np.int64, count=m)
+        late = np.frombuffer(self._late, dtype=np.int64, count=m)
+        if m == 0:
+            return {"periods": self.n, "intervals": 0}
+        a = np.abs(err)
+        return {
+            "periods": self.n,
+            "intervals": int(m),
+            "period_s": self.period_ns / NS_PER_S,
+            "p50_abs_error_s": float(np.percentile(a, 50)) / NS_PER_S,
+            "p99_abs_error_s": float(np.percentile(a, 99)) / NS_PER_S,
+            "max_abs_error_s": float(a.max()) / NS_PER_S,
+            "within_tolerance_fraction": float(np.mean(a <= TOLERANCE_NS)),
+            "tolerance_s": TOLERANCE_NS / NS_PER_S,
+            "late_p99_s": float(np.percentile(late, 99)) / NS_PER_S,
+            "reschedules": self.reschedules,
+            "timer_slack_1ns": self.timer_slack_ok,
+        }
+
+
+def timing_line(name: str, s: dict[str, Any]) -> str:
+    """One human-readable timing summary line."""
+    if not s.get("intervals"):
+        return f"{name} timing: {s.get('periods', 0)} periods (too few for statistics)"
+    return (
+        f"{name} timing: {s['periods']} periods, period error |e| p50 "
+        f"{s['p50_abs_error_s'] * 1e6:.0f} us, p99 {s['p99_abs_error_s'] * 1e6:.0f} us, "
+        f"max {s['max_abs_error_s'] * 1e6:.0f} us, within +-0.5 ms "
+        f"{100 * s['within_tolerance_fraction']:.2f} %, reschedules {s['reschedules']}"
+    )

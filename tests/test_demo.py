@@ -1,0 +1,79 @@
+"""teleop-demo end to end: three processes on loopback, compared with the simulator."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from common.channel import parse_profile_argument
+from common.config import resolve
+from common.metrics import tracking_metrics
+from common.sim import run as sim_run
+from master_station.demo import main as demo_main
+from netem.probe import free_port
+
+SETS = ["reference.draw_s=6", "reference.hold_s=3"]
+
+
+@pytest.mark.slow
+def test_demo_tracks_like_the_simulator(tmp_path):
+    out = tmp_path / "run"
+    argv = [
+        sys.executable,
+        "-m",
+        "master_station.demo",
+        "--out",
+        str(out),
+        "--listen",
+        f"tcp/127.0.0.1:{free_port()}",
+    ]
+    for s in SETS:
+        argv += ["--set", s]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    for name in ("relay.mcap", "slave.mcap", "master.mcap"):
+        assert (out / name).stat().st_size > 0
+    m2s, s2m = parse_profile_argument("gaussian:0.5,0.025")
+    log = sim_run(resolve(None, SETS), m2s, s2m).log
+    sim = tracking_metrics(
+        dt_s=log.dt_s,
+        q_m=log.q_m,
+        x_m=log.x_m,
+        p_est=log.p_est,
+        q_s=log.q_s,
+        x_s=log.x_s,
+        tau_s=log.tau_s,
+        cmd_seq=log.cmd_seq,
+    )
+    print(json.dumps(summary, indent=1))
+    assert summary["stable"]
+    assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]
+    assert summary["final_error_rad"] < 1e-3
+    assert summary["relay_lateness_p50_s"] is not None
+    assert summary["relay_lateness_p99_s"] is not None
+    for role in ("master", "slave"):
+        assert 0.9 <= summary["loop_within_tolerance_fraction"][role] <= 1.0
+    assert summary["wall_s"] < 60
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--out", "d", "--method", "nope"],
+        ["--out", "d", "--listen", "tcp/localhost"],
+        ["--out", "d", "--delay", "weird:1"],
+        ["--out", "d", "--set", "reference.draw_s=-1"],
+        ["--duration-s", "3"],
+    ],
+)
+def test_demo_bad_flags(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert demo_main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith("error: ")
+    assert not (tmp_path / "d").exists()
