@@ -209,7 +209,9 @@ class Controller:
                 kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
                 kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
             )
-            new = state._replace(smo=smo_step(self.smo, s, u, inp.p_d, inp.w_d))
+            new = ControllerState(
+                smo_step(self.smo, s, u, inp.p_d, inp.w_d), state.aligned, state.history, None
+            )
             return new, ControlOutput(u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est)
         if m == "pd":
             u = (
@@ -254,7 +256,7 @@ class Controller:
             pz_new[i] = pz[i] + ga * wz[i] + de * d_hat[i]
             wz_new[i] = al * wz[i] + be * d_hat[i]
         cd = ((zc_new[0], zc_new[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u)
-        return state._replace(cdob=cd), ControlOutput(
+        return ControllerState(None, False, None, cd), ControlOutput(
             u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est
         )
 

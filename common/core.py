@@ -186,12 +186,17 @@ def master_receive(
     if epoch == state.fb_epoch and seq <= state.fb_seq:
         return state._replace(rejected=state.rejected + 1), False
     return (
-        state._replace(
-            fb_seq=seq,
-            fb_epoch=epoch,
-            p_d=(float(q[0]), float(q[1])),
-            w_d=(float(dq[0]), float(dq[1])),
-            fb_cmd_seq=cmd_seq,
+        MasterCoreState(
+            state.k,
+            state.ctrl,
+            state.dob,
+            state.tau_total_prev,
+            seq,
+            epoch,
+            (float(q[0]), float(q[1])),
+            (float(dq[0]), float(dq[1])),
+            cmd_seq,
+            state.rejected,
         ),
         True,
     )
@@ -229,11 +234,17 @@ def master_step(
         )
     else:
         tau_motor = (_clip(out.tau_master[0], lim), _clip(out.tau_master[1], lim))
-    new = state._replace(
-        k=state.k + 1,
-        ctrl=ctrl_state,
-        dob=dob_state,
-        tau_total_prev=(tau_motor[0] + tau_hand[0], tau_motor[1] + tau_hand[1]),
+    new = MasterCoreState(
+        state.k + 1,
+        ctrl_state,
+        dob_state,
+        (tau_motor[0] + tau_hand[0], tau_motor[1] + tau_hand[1]),
+        state.fb_seq,
+        state.fb_epoch,
+        state.p_d,
+        state.w_d,
+        state.fb_cmd_seq,
+        state.rejected,
     )
     return new, MasterOutput(out, tau_motor, tau_hat)
 
@@ -382,7 +393,17 @@ def slave_apply(state: SlaveCoreState, cmd: AppliedCommand, t_ns: int) -> SlaveC
     cur = state.cmd
     if cur is not None and cmd.epoch == cur.epoch and cmd.seq <= cur.seq:
         return state
-    return state._replace(cmd=cmd, cmd_received_ns=t_ns)
+    return SlaveCoreState(
+        state.k,
+        state.dob,
+        state.tau_prev,
+        cmd,
+        t_ns,
+        state.holding,
+        state.q_hold,
+        state.rejected,
+        state.reject_reasons,
+    )
 
 
 class SlaveOutput(NamedTuple):
@@ -437,5 +458,15 @@ def slave_step(
     tau = (_clip(tau_ref[0], lim), _clip(tau_ref[1], lim))
     if tau != tau_ref:
         flags |= FEEDBACK_FLAG_TORQUE_LIMITED
-    new = state._replace(k=state.k + 1, dob=dob_state, tau_prev=tau, holding=holding, q_hold=q_hold)
+    new = SlaveCoreState(
+        state.k + 1,
+        dob_state,
+        tau,
+        cmd,
+        state.cmd_received_ns,
+        holding,
+        q_hold,
+        state.rejected,
+        state.reject_reasons,
+    )
     return new, SlaveOutput(tau, tau_hat, echo[0], echo[1], echo[2], flags)

@@ -170,9 +170,7 @@ def make_reference(
             dx[active] = ds[active, None] * delta / _STEP_RAMP_S
     else:
         raise UserError(f"unknown reference '{kind}' (choose from five, circle, step)")
-    q = np.empty_like(x)
-    for k in range(n):
-        q[k] = robot.inverse_kinematics(x[k])
+    q = robot.inverse_kinematics_batch(x)
     return Reference(kind, dt_s, x, dx, q, lead_s + draw_s)
 
 

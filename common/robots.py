@@ -442,6 +442,33 @@ class Robot:
             t1 += e1
             t2 += e2
         fx, fy = (0.0, 0.0) if f_handle is None else f_handle.tolist()
+        q1, q2, v1, v2 = self.step_floats(q1, q2, dq1, dq2, t1, t2, fx, fy, dt_s)
+        return np.array((q1, q2)), np.array((v1, v2))
+
+    def step_floats(
+        self,
+        q1: float,
+        q2: float,
+        dq1: float,
+        dq2: float,
+        t1: float,
+        t2: float,
+        fx: float,
+        fy: float,
+        dt_s: float,
+    ) -> tuple[float, float, float, float]:
+        """:meth:`step` on plain floats (the simulator's hot path; same integrator).
+
+        Args:
+            q1, q2: joint angles [rad].
+            dq1, dq2: joint velocities [rad/s].
+            t1, t2: total joint torque, actuators plus external [N m].
+            fx, fy: handle force [N].
+            dt_s: step length [s].
+
+        Returns:
+            (q1, q2, dq1, dq2) after the step.
+        """
         m11, m12, m22, r1, r2 = self._core(q1, q2, dq1, dq2, fx, fy)
         r1 += t1 - self._b1 * dq1
         r2 += t2 - self._b2 * dq2
@@ -451,7 +478,38 @@ class Robot:
         if self._has_coulomb:
             k = 1.0 / dt_s
             v1, v2 = _implicit_coulomb(v1, v2, m11 * k, m12 * k, m22 * k, self._fc1, self._fc2)
-        return np.array((q1 + dt_s * v1, q2 + dt_s * v2)), np.array((v1, v2))
+        return q1 + dt_s * v1, q2 + dt_s * v2, v1, v2
+
+    def handle_floats(
+        self, q1: float, q2: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """Handle position and Jacobian on plain floats: (x, y, J11, J12, J21, J22)."""
+        raise NotImplementedError
+
+    def forward_kinematics_batch(self, q: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`forward_kinematics`: (N, 2) joint angles -> (N, 2) positions [m].
+
+        Rows that cannot be assembled (or NaN rows) give NaN instead of raising.
+        """
+        raise NotImplementedError
+
+    def inverse_kinematics_batch(self, x: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`inverse_kinematics`: (N, 2) positions -> (N, 2) angles [rad].
+
+        Raises:
+            UserError: If any row is unreachable (the first such row is named).
+        """
+        raise NotImplementedError
+
+    def _check_batch_ik(self, x: np.ndarray, q: np.ndarray, what: str) -> np.ndarray:
+        back = self.forward_kinematics_batch(q)
+        bad = ~(np.abs(back - x).sum(axis=1) <= 1e-9 * (1.0 + np.abs(x).sum(axis=1)))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise UserError(
+                f"{what} target ({x[i, 0]:.4g}, {x[i, 1]:.4g}) m is out of reach (row {i})"
+            )
+        return q
 
     def step_rk4(
         self,
@@ -622,6 +680,45 @@ class Scara(Robot):
         q2 = math.acos(c2)
         q1 = math.atan2(py, px) - math.atan2(l2 * math.sin(q2), l1 + l2 * c2)
         return np.array((_wrap(q1), q2))
+
+    def forward_kinematics_batch(self, q: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`forward_kinematics` [m]."""
+        q = np.asarray(q, dtype=float)
+        q1, q12 = q[:, 0], q[:, 0] + q[:, 1]
+        return np.column_stack(
+            [
+                self._l1 * np.cos(q1) + self._l2 * np.cos(q12),
+                self._l1 * np.sin(q1) + self._l2 * np.sin(q12),
+            ]
+        )
+
+    def inverse_kinematics_batch(self, x: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`inverse_kinematics` (q2 >= 0 branch) [rad]."""
+        x = np.asarray(x, dtype=float)
+        px, py = x[:, 0], x[:, 1]
+        l1, l2 = self._l1, self._l2
+        c2 = (px * px + py * py - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+        with np.errstate(invalid="ignore"):
+            q2 = np.arccos(c2)
+        q1 = np.arctan2(py, px) - np.arctan2(l2 * np.sin(q2), l1 + l2 * c2)
+        q = np.column_stack([np.arctan2(np.sin(q1), np.cos(q1)), q2])
+        return self._check_batch_ik(x, q, "SCARA")
+
+    def handle_floats(
+        self, q1: float, q2: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """End-effector position and Jacobian on plain floats: (x, y, J11, J12, J21, J22)."""
+        l1, l2 = self._l1, self._l2
+        s1, c1 = math.sin(q1), math.cos(q1)
+        s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+        return (
+            l1 * c1 + l2 * c12,
+            l1 * s1 + l2 * s12,
+            -l1 * s1 - l2 * s12,
+            -l2 * s12,
+            l1 * c1 + l2 * c12,
+            l2 * c12,
+        )
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Return J(q) (2x2) [m/rad], end-effector velocity = J dq."""
@@ -806,6 +903,54 @@ class Pantograph(Robot):
                 f"pantograph target ({px:.4g}, {py:.4g}) m is not in the elbow-up assembly mode"
             )
         return np.array((t1, t5))
+
+    def forward_kinematics_batch(self, q: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`forward_kinematics` (NaN where the linkage cannot close) [m]."""
+        q = np.asarray(q, dtype=float)
+        a1, a2, a3, a4, a5 = self._a
+        x2, y2 = a1 * np.cos(q[:, 0]), a1 * np.sin(q[:, 0])
+        x4, y4 = a4 * np.cos(q[:, 1]) - a5, a4 * np.sin(q[:, 1])
+        dx, dy = x4 - x2, y4 - y2
+        d2 = dx * dx + dy * dy
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.sqrt(d2)
+            b = (a2 * a2 - a3 * a3 + d2) / (2.0 * d)
+            h = np.sqrt(a2 * a2 - b * b)
+            bd, hd = b / d, h / d
+        return np.column_stack([x2 + bd * dx + hd * dy, y2 + bd * dy - hd * dx])
+
+    def inverse_kinematics_batch(self, x: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`inverse_kinematics` (elbow-out/up branch) [rad]."""
+        x = np.asarray(x, dtype=float)
+        a1, a2, a3, a4, a5 = self._a
+        px, py = x[:, 0], x[:, 1]
+        r1 = np.hypot(px, py)
+        r5 = np.hypot(px + a5, py)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t1 = np.pi - np.arccos((a1 * a1 + r1 * r1 - a2 * a2) / (2.0 * a1 * r1))
+            t1 = t1 - np.arctan2(py, -px)
+            t5 = np.arctan2(py, px + a5) + np.arccos(
+                (r5 * r5 + a4 * a4 - a3 * a3) / (2.0 * r5 * a4)
+            )
+        q = np.column_stack([np.arctan2(np.sin(t1), np.cos(t1)), np.arctan2(np.sin(t5), np.cos(t5))])
+        return self._check_batch_ik(x, q, "pantograph")
+
+    def handle_floats(
+        self, q1: float, q2: float
+    ) -> tuple[float, float, float, float, float, float]:
+        """Handle position and Jacobian on plain floats: (x, y, J11, J12, J21, J22)."""
+        k = self._fk(q1, q2)
+        p21, p25 = self._rates(k)[:2]
+        a1, a2 = self._a[0], self._a[1]
+        c1, s1, e2x, e2y = k[0], k[1], k[5], k[6]
+        return (
+            k[4],
+            k[9],
+            -a1 * s1 - a2 * p21 * e2y,
+            -a2 * p25 * e2y,
+            a1 * c1 + a2 * p21 * e2x,
+            a2 * p25 * e2x,
+        )
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Return J(q) (2x2) [m/rad], handle velocity = J dtheta."""

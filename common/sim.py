@@ -141,12 +141,13 @@ def run(
     mp = master_params(config, bounds)
     sp = slave_params(config)
     q0 = reference.q_rad[0]
-    q_m = q0.copy()
-    dq_m = np.zeros(2)
-    q_s = q0 + np.asarray(config.slave.initial_offset_rad)
-    dq_s = np.zeros(2)
-    ms = master_init(mp, tuple(q0.tolist()))
-    ss = slave_init(sp, tuple(q_s.tolist()))
+    qm0, qm1 = float(q0[0]), float(q0[1])
+    dqm0 = dqm1 = 0.0
+    off = config.slave.initial_offset_rad
+    qs0, qs1 = qm0 + off[0], qm1 + off[1]
+    dqs0 = dqs1 = 0.0
+    ms = master_init(mp, (qm0, qm1))
+    ss = slave_init(sp, (qs0, qs1))
 
     rng_m2s = ChannelRngs.from_seed(config.run.seed, "m2s")
     rng_s2m = ChannelRngs.from_seed(config.run.seed, "s2m")
@@ -154,61 +155,41 @@ def run(
     ch_s2m = ChannelState()
     line_m2s = DelayLine(capacity=1 << 20)
     line_s2m = DelayLine(capacity=1 << 20)
-    dist_s = device_disturbance(config, "slave")
-    dist_m = device_disturbance(config, "master")
     jitter_ns = round(config.receiver.jitter_buffer_s * NS_PER_S)
     playout_s = PlayoutBuffer(dt_ns, jitter_ns)
     playout_m = PlayoutBuffer(dt_ns, jitter_ns)
+    dist_s = device_disturbance(config, "slave")
+    dist_m = device_disturbance(config, "master")
     k_h = config.operator.stiffness_n_per_m
     b_h = config.operator.damping_ns_per_m
 
-    # Preallocated logs.
-    def arr() -> np.ndarray:
-        return np.full((n, 2), np.nan)
-
-    L = {
-        name: arr()
-        for name in [
-            "q_m",
-            "dq_m",
-            "x_m",
-            "u",
-            "cmd_q_ref",
-            "cmd_kp",
-            "cmd_kd",
-            "p_est",
-            "w_est",
-            "p_d",
-            "tau_m",
-            "tau_dis_m",
-            "f_hand",
-            "q_s",
-            "dq_s",
-            "x_s",
-            "tau_s",
-            "tau_dis_s",
-        ]
-    }
-    fb_seq = np.full(n, -1, dtype=np.int64)
-    cmd_seq = np.full(n, -1, dtype=np.int64)
-    fb_flags = np.zeros(n, dtype=np.int64)
-    m2s_delay = np.full(n, -1, dtype=np.int64)
-    s2m_delay = np.full(n, -1, dtype=np.int64)
+    # Per-period records, turned into arrays after the loop.
+    m_rows: list[tuple[float, ...]] = []  # q_m, dq_m, f_hand, fb_seq
+    m_out: list[Any] = []  # MasterOutput
+    m_pd: list[tuple[float, float]] = []
+    s_rows: list[tuple[float, float, float, float]] = []  # q_s, dq_s
+    s_out: list[Any] = []  # SlaveOutput
+    m2s_delay: list[int] = []
+    s2m_delay: list[int] = []
     m2s_deliv: list[tuple[int, int]] = []
     s2m_deliv: list[tuple[int, int]] = []
     commands: list[AppliedCommand] = []
     feedback: list[tuple[int, tuple[float, float], tuple[float, float]]] = []
-    x_ref_all, dx_ref_all = reference.x_m, reference.dx_m_s
+    x_ref_all = reference.x_m.tolist()
+    dx_ref_all = reference.dx_m_s.tolist()
     n_ref = len(x_ref_all)
-    cmd_flags = 0
+    step_m = master_robot.step_floats
+    step_s = slave_robot.step_floats
+    handle_m = master_robot.handle_floats
+    isfinite = math.isfinite
+    disturb_m, disturb_s = dist_m.active, dist_s.active
     diverged = False
 
     k = 0
     for k in range(n):
         t_ns = k * dt_ns
-        t_s = k * dt
-        qs = (float(q_s[0]), float(q_s[1]))
-        dqs = (float(dq_s[0]), float(dq_s[1]))
+        qs = (qs0, qs1)
+        dqs = (dqs0, dqs1)
         # ---- slave station
         for release_ns, seq in line_m2s.pop_due_entries(t_ns):
             m2s_deliv.append((release_ns, seq))
@@ -222,7 +203,7 @@ def run(
         feedback.append((so.cmd_seq, qs, dqs))
         res = draw_detailed(s2m, ch_s2m, t_ns, rng_s2m)
         ch_s2m = res.state
-        s2m_delay[k] = -1 if res.lost else res.delay_ns[0]
+        s2m_delay.append(-1 if res.lost else res.delay_ns[0])
         for release_ns in res.release_ns:
             line_s2m.push(release_ns, k)
         # ---- master station
@@ -233,74 +214,88 @@ def run(
         if due is not None:
             echo, fq, fdq = feedback[due]
             ms, _ = master_receive(ms, SIM_EPOCH, due, echo, fq, fdq)
-        x_m = master_robot.forward_kinematics(q_m)
-        jac_m = master_robot.jacobian(q_m)
-        kr = k if k < n_ref else n_ref - 1
-        f_hand = k_h * (x_ref_all[kr] - x_m) + b_h * (dx_ref_all[kr] - jac_m @ dq_m)
-        tau_hand = jac_m.T @ f_hand
-        qm = (float(q_m[0]), float(q_m[1]))
-        ms, mo = master_step(mp, ms, qm, (float(dq_m[0]), float(dq_m[1])), tuple(tau_hand.tolist()))
+        # operator hand on the master handle (force sensed, see common.core)
+        x0, x1, j11, j12, j21, j22 = handle_m(qm0, qm1)
+        xr0, xr1 = x_ref_all[k if k < n_ref else n_ref - 1]
+        vr0, vr1 = dx_ref_all[k if k < n_ref else n_ref - 1]
+        fh0 = k_h * (xr0 - x0) + b_h * (vr0 - j11 * dqm0 - j12 * dqm1)
+        fh1 = k_h * (xr1 - x1) + b_h * (vr1 - j21 * dqm0 - j22 * dqm1)
+        tau_hand = (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1)
+        ms, mo = master_step(mp, ms, (qm0, qm1), (dqm0, dqm1), tau_hand)
         c = mo.control
-        cmd_flags = c.flags
         commands.append(
             AppliedCommand(SIM_EPOCH, k, t_ns, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags)
         )
         res = draw_detailed(m2s, ch_m2s, t_ns, rng_m2s)
         ch_m2s = res.state
-        m2s_delay[k] = -1 if res.lost else res.delay_ns[0]
+        m2s_delay.append(-1 if res.lost else res.delay_ns[0])
         for release_ns in res.release_ns:
             line_m2s.push(release_ns, k)
-        # ---- logs
-        L["q_m"][k] = q_m
-        L["dq_m"][k] = dq_m
-        L["x_m"][k] = x_m
-        L["u"][k] = c.tau
-        L["cmd_q_ref"][k] = c.q_ref
-        L["cmd_kp"][k] = c.kp
-        L["cmd_kd"][k] = c.kd
-        L["p_est"][k] = c.p_est
-        L["w_est"][k] = c.w_est
-        L["p_d"][k] = ms.p_d
-        L["tau_m"][k] = mo.tau_motor
-        L["tau_dis_m"][k] = mo.tau_dis_hat
-        L["f_hand"][k] = f_hand
-        fb_seq[k] = ms.fb_seq
-        L["q_s"][k] = qs
-        L["dq_s"][k] = dqs
-        L["x_s"][k] = slave_robot.forward_kinematics(q_s)
-        L["tau_s"][k] = so.tau
-        L["tau_dis_s"][k] = so.tau_dis_hat
-        cmd_seq[k] = so.cmd_seq
-        fb_flags[k] = so.flags
-        # ---- plants
-        tau_ext_m = dist_m.at(t_s) if dist_m.active else None
-        q_m, dq_m = master_robot.step(
-            q_m, dq_m, np.asarray(mo.tau_motor), dt, tau_ext=tau_ext_m, f_handle=f_hand
-        )
-        tau_ext_s = dist_s.at(t_s) if dist_s.active else None
-        q_s, dq_s = slave_robot.step(q_s, dq_s, np.asarray(so.tau), dt, tau_ext=tau_ext_s)
-        err = abs(qs[0] - qm[0]) + abs(qs[1] - qm[1])
-        if not math.isfinite(err) or err > DIVERGED_RAD or not np.isfinite(q_s).all():
+        # ---- records
+        m_rows.append((qm0, qm1, dqm0, dqm1, fh0, fh1, ms.fb_seq))
+        m_pd.append(ms.p_d)
+        m_out.append(mo)
+        s_rows.append((qs0, qs1, dqs0, dqs1))
+        s_out.append(so)
+        # ---- plants, inputs held over the period
+        tm0, tm1 = mo.tau_motor
+        if disturb_m:
+            d = dist_m.at(k * dt)
+            tm0, tm1 = tm0 + d[0], tm1 + d[1]
+        qm0, qm1, dqm0, dqm1 = step_m(qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt)
+        ts0, ts1 = so.tau
+        if disturb_s:
+            d = dist_s.at(k * dt)
+            ts0, ts1 = ts0 + d[0], ts1 + d[1]
+        qs0, qs1, dqs0, dqs1 = step_s(qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt)
+        err = abs(qs0 - qm0) + abs(qs1 - qm1)
+        if not (isfinite(err) and err < DIVERGED_RAD):
             diverged = True
             break
     n_done = k + 1
+    idx_ref = np.minimum(np.arange(n_done), n_ref - 1)
+    mr = np.array(m_rows, dtype=float).reshape(-1, 7)
+    sr = np.array(s_rows, dtype=float).reshape(-1, 4)
+    q_m_arr, q_s_arr = mr[:, 0:2], sr[:, 0:2]
+    ctrl = [o.control for o in m_out]
+
+    def pairs(values: list[Any]) -> np.ndarray:
+        return np.array(values, dtype=float).reshape(-1, 2)
+
     log = SimLog(
         dt_s=dt,
         n=n_done,
         t_s=np.arange(n_done) * dt,
-        q_ref=reference.q_rad[np.minimum(np.arange(n_done), n_ref - 1)],
-        x_ref=reference.x_m[np.minimum(np.arange(n_done), n_ref - 1)],
-        cmd_flags=cmd_flags,
-        fb_seq=fb_seq[:n_done],
-        cmd_seq=cmd_seq[:n_done],
-        fb_flags=fb_flags[:n_done],
+        q_m=q_m_arr,
+        dq_m=mr[:, 2:4],
+        x_m=master_robot.forward_kinematics_batch(q_m_arr),
+        q_ref=reference.q_rad[idx_ref],
+        x_ref=reference.x_m[idx_ref],
+        u=pairs([c.tau for c in ctrl]),
+        cmd_q_ref=pairs([c.q_ref for c in ctrl]),
+        cmd_kp=pairs([c.kp for c in ctrl]),
+        cmd_kd=pairs([c.kd for c in ctrl]),
+        cmd_flags=ctrl[-1].flags if ctrl else 0,
+        p_est=pairs([c.p_est for c in ctrl]),
+        w_est=pairs([c.w_est for c in ctrl]),
+        p_d=pairs(m_pd),
+        tau_m=pairs([o.tau_motor for o in m_out]),
+        tau_dis_m=pairs([o.tau_dis_hat for o in m_out]),
+        f_hand=mr[:, 4:6],
+        fb_seq=mr[:, 6].astype(np.int64),
+        q_s=q_s_arr,
+        dq_s=sr[:, 2:4],
+        x_s=slave_robot.forward_kinematics_batch(q_s_arr),
+        tau_s=pairs([o.tau for o in s_out]),
+        tau_dis_s=pairs([o.tau_dis_hat for o in s_out]),
+        cmd_seq=np.array([o.cmd_seq for o in s_out], dtype=np.int64),
+        fb_flags=np.array([o.flags for o in s_out], dtype=np.int64),
         m2s_delivered=np.array(m2s_deliv, dtype=np.int64).reshape(-1, 2),
         s2m_delivered=np.array(s2m_deliv, dtype=np.int64).reshape(-1, 2),
-        m2s_delay_ns=m2s_delay[:n_done],
-        s2m_delay_ns=s2m_delay[:n_done],
+        m2s_delay_ns=np.array(m2s_delay, dtype=np.int64),
+        s2m_delay_ns=np.array(s2m_delay, dtype=np.int64),
         rejected_commands=ss.rejected,
         diverged=diverged,
-        **{name: a[:n_done] for name, a in L.items()},
     )
     return SimResult(
         config=config,
