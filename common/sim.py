@@ -34,6 +34,7 @@ from common.core import (
     slave_receive,
     slave_step,
 )
+from common.errors import UserError
 from common.reference import Reference
 from common.setup import (
     delay_upper_bound_s,
@@ -242,12 +243,16 @@ def run(
         if disturb_m:
             d = dist_m.at(k * dt)
             tm0, tm1 = tm0 + d[0], tm1 + d[1]
-        qm0, qm1, dqm0, dqm1 = step_m(qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt)
         ts0, ts1 = so.tau
         if disturb_s:
             d = dist_s.at(k * dt)
             ts0, ts1 = ts0 + d[0], ts1 + d[1]
-        qs0, qs1, dqs0, dqs1 = step_s(qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt)
+        try:
+            qm0, qm1, dqm0, dqm1 = step_m(qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt)
+            qs0, qs1, dqs0, dqs1 = step_s(qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt)
+        except UserError:  # the linkage reached a singularity: the run has diverged
+            diverged = True
+            break
         err = abs(qs0 - qm0) + abs(qs1 - qm1)
         if not (isfinite(err) and err < DIVERGED_RAD):
             diverged = True

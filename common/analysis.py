@@ -1,0 +1,737 @@
+"""Pure computations over decoded teleop logs: tracking metrics, realized delays, traces.
+
+Everything here takes decoded messages or arrays and returns numbers; no file, clock or
+socket (``common.replay_cli`` reads the MCAP files and feeds these accumulators).
+
+* :class:`TrackingCollector`: the ``teleop-sim`` summary metrics (``common.metrics``,
+  reference notes section 11) from ``MasterState`` / ``SlaveState`` rows. Up to
+  ``exact_limit`` slave periods it keeps compact columns and calls
+  :func:`common.metrics.tracking_metrics` on them, which is bit-for-bit the simulator's
+  summary (same arrays, same function). Beyond that it switches to a streaming mode with
+  bounded memory (a ring of the last ``ring`` master rows for the delay alignment,
+  per-block partial sums added with :func:`math.fsum`); the result then differs from the
+  in-memory computation only by float summation order (relative 1e-15 or so).
+* :class:`DelayAccumulator`: realized one-way delays of one direction from ``sent`` and
+  ``delivered`` records matched by ``seq``: exact integer moments, a 10 µs histogram for
+  percentiles and plots, loss, duplicates, reordering; memory bounded by the number of
+  messages in flight.
+* :func:`sim_delay_trace` / :func:`station_delay_trace`: the per-message delay sequence a
+  run experienced, in the simulator's message indexing, for ``teleop-replay resim``;
+  :func:`trace_profile` turns it into a :class:`common.channel.ChannelProfile` that
+  ``common.sim.run`` replays message by message.
+"""
+
+from __future__ import annotations
+
+import math
+from array import array
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common.channel import ChannelProfile, ChannelRngs, ChannelState, TraceDelay, draw_detailed
+from common.metrics import STABLE_MAX_ERROR_RAD, tracking_metrics
+
+NS_PER_S = 1_000_000_000
+#: Histogram bin width of realized delays [ns] (percentile resolution).
+DELAY_BIN_NS = 10_000
+#: Histogram range [ns]; larger delays go to an exact overflow list.
+DELAY_HIST_MAX_NS = 10 * NS_PER_S
+#: Percentiles reported for realized delays.
+PERCENTILES = (1.0, 5.0, 25.0, 50.0, 75.0, 95.0, 99.0, 99.9)
+#: Default number of slave periods kept in memory for the exact metrics (~100 MB).
+EXACT_LIMIT = 1_000_000
+
+
+# --------------------------------------------------------------------------- tracking
+
+
+class TrackingCollector:
+    """Summary metrics of a run from master and slave state rows.
+
+    Feed rows in (approximately) log-time order with :meth:`master` and :meth:`slave`,
+    then call :meth:`result`. The slave rows used are those inside the master's time
+    span (as ``teleop-demo`` does; in a simulator log that is every row).
+    """
+
+    def __init__(
+        self, dt_s: float, *, exact_limit: int = EXACT_LIMIT, ring: int = 1 << 16
+    ) -> None:
+        """Create an empty collector.
+
+        Args:
+            dt_s: Loop period [s].
+            exact_limit: Slave rows kept for the exact computation; beyond it, streaming.
+            ring: Master rows kept for the delay alignment in streaming mode.
+        """
+        self.dt_s = dt_s
+        self.exact_limit = exact_limit
+        # exact columns
+        self._m_seq = array("q")
+        self._m_stamp = array("q")
+        self._m_vals = array("d")  # q(2) x(2) p(2) per row
+        self._s_stamp = array("q")
+        self._s_vals = array("d")  # q(2) x(2) tau(2) per row
+        self._s_cmd = array("q")
+        self._stream: _StreamedTracking | None = None
+        self._ring = ring
+
+    @property
+    def streaming(self) -> bool:
+        """Whether the collector switched to bounded-memory streaming."""
+        return self._stream is not None
+
+    def master(self, seq: int, stamp_ns: int, q: Sequence[float], x: Sequence[float], p: Sequence[float]) -> None:  # noqa: E501
+        """One ``MasterState`` row (``q_rad``, ``x_m``, ``p_e_rad``)."""
+        if self._stream is not None:
+            self._stream.master(seq, stamp_ns, (*q, *x, *p))
+            return
+        self._m_seq.append(seq)
+        self._m_stamp.append(stamp_ns)
+        self._m_vals.extend((*q, *x, *p))
+
+    def slave(
+        self,
+        stamp_ns: int,
+        q: Sequence[float],
+        x: Sequence[float],
+        tau: Sequence[float],
+        cmd_seq: int,
+    ) -> None:
+        """One ``SlaveState`` row (``q_rad``, ``x_m``, ``tau_nm``, ``cmd_seq``)."""
+        if self._stream is not None:
+            self._stream.slave(stamp_ns, (*q, *x, *tau), cmd_seq)
+            return
+        self._s_stamp.append(stamp_ns)
+        self._s_vals.extend((*q, *x, *tau))
+        self._s_cmd.append(cmd_seq)
+        if len(self._s_stamp) > self.exact_limit:
+            self._switch()
+
+    def _switch(self) -> None:
+        st = _StreamedTracking(self.dt_s, self._ring)
+        mv = np.frombuffer(self._m_vals, dtype=np.float64).reshape(-1, 6)
+        sv = np.frombuffer(self._s_vals, dtype=np.float64).reshape(-1, 6)
+        events = [(t, 0, i) for i, t in enumerate(self._m_stamp)]
+        events += [(t, 1, i) for i, t in enumerate(self._s_stamp)]
+        events.sort()
+        for _, kind, i in events:
+            if kind == 0:
+                st.master(self._m_seq[i], self._m_stamp[i], tuple(mv[i].tolist()))
+            else:
+                st.slave(self._s_stamp[i], tuple(sv[i].tolist()), self._s_cmd[i])
+        self._stream = st
+        self._m_seq = array("q")
+        self._m_stamp = array("q")
+        self._m_vals = array("d")
+        self._s_stamp = array("q")
+        self._s_vals = array("d")
+        self._s_cmd = array("q")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The exact-mode arrays ``q_m, x_m, p_est`` (by seq) and windowed slave arrays.
+
+        Raises:
+            RuntimeError: In streaming mode (arrays were not kept).
+        """
+        if self._stream is not None:
+            raise RuntimeError("streaming mode keeps no arrays")
+        seq = np.frombuffer(self._m_seq, dtype=np.int64)
+        mv = np.frombuffer(self._m_vals, dtype=np.float64).reshape(-1, 6)
+        n = int(seq.max()) + 1 if seq.size else 0
+        m = np.full((n, 6), np.nan)
+        m[seq] = mv
+        stamps = np.frombuffer(self._m_stamp, dtype=np.int64)
+        s_stamp = np.frombuffer(self._s_stamp, dtype=np.int64)
+        sv = np.frombuffer(self._s_vals, dtype=np.float64).reshape(-1, 6)
+        s_cmd = np.frombuffer(self._s_cmd, dtype=np.int64)
+        if stamps.size:
+            t_first, t_last = int(stamps.min()), int(stamps.max())
+            win = (s_stamp >= t_first) & (s_stamp <= t_last)
+        else:
+            win = np.zeros(len(s_stamp), dtype=bool)
+        return {
+            "q_m": m[:, 0:2],
+            "x_m": m[:, 2:4],
+            "p_est": m[:, 4:6],
+            "master_stamp_ns": stamps,
+            "q_s": sv[win, 0:2],
+            "x_s": sv[win, 2:4],
+            "tau_s": sv[win, 4:6],
+            "cmd_seq": s_cmd[win],
+            "slave_stamp_ns": s_stamp[win],
+        }
+
+    def result(self, finished: bool = True) -> dict[str, Any]:
+        """``tracking_metrics`` keys plus ``metrics_mode`` (``exact`` or ``streamed``)."""
+        if self._stream is not None:
+            out = self._stream.result(finished)
+            out["metrics_mode"] = "streamed"
+            return out
+        a = self.arrays()
+        out = tracking_metrics(
+            dt_s=self.dt_s,
+            q_m=a["q_m"],
+            x_m=a["x_m"],
+            p_est=a["p_est"],
+            q_s=a["q_s"],
+            x_s=a["x_s"],
+            tau_s=a["tau_s"],
+            cmd_seq=a["cmd_seq"],
+            finished=finished,
+        )
+        out["metrics_mode"] = "exact"
+        return out
+
+
+class _SumSq:
+    """Sum of squares and count of the finite elements, block partial sums via fsum."""
+
+    def __init__(self) -> None:
+        self.parts: list[float] = []
+        self.count = 0
+        self.max_abs = -math.inf
+        self.any_nan = False
+
+    def add(self, a: np.ndarray) -> None:
+        if a.size == 0:
+            return
+        fin = np.isfinite(a)
+        if not fin.all():
+            self.any_nan = True
+            a = a[fin]
+        if a.size:
+            self.parts.append(float(np.sum(a * a)))
+            self.count += int(a.size)
+            self.max_abs = max(self.max_abs, float(np.max(np.abs(a))))
+
+    def rms(self) -> float:
+        return math.sqrt(math.fsum(self.parts) / self.count) if self.count else math.nan
+
+
+class _StreamedTracking:
+    """Bounded-memory version of ``tracking_metrics`` (see :class:`TrackingCollector`)."""
+
+    BLOCK = 4096
+
+    def __init__(self, dt_s: float, ring: int) -> None:
+        self.dt_s = dt_s
+        self.R = ring
+        self.ring_seq = np.full(ring, -1, dtype=np.int64)
+        self.ring_val = np.full((ring, 6), np.nan)
+        self.n_master = 0
+        self.max_seq = -1
+        self.master_finite = True
+        self.t_first: int | None = None
+        self.t_last: int | None = None
+        self.pending: deque[tuple[int, tuple[float, ...], int]] = deque()
+        self.M = 0  # slave rows in the window
+        self.slave_finite = True
+        self.unaligned = 0
+        self.aligned, self.raw, self.path, self.pred, self.effort = (_SumSq() for _ in range(5))
+        self.last_raw: tuple[int, float] = (-1, math.nan)
+        self._buf: list[list[Any]] = [[], [], [], [], []]
+
+    def master(self, seq: int, stamp_ns: int, vals: tuple[float, ...]) -> None:
+        i = seq % self.R
+        self.ring_seq[i] = seq
+        self.ring_val[i] = vals
+        self.n_master += 1
+        self.max_seq = max(self.max_seq, seq)
+        if not all(math.isfinite(v) for v in vals[:2]):
+            self.master_finite = False
+        self.t_first = stamp_ns if self.t_first is None else min(self.t_first, stamp_ns)
+        self.t_last = stamp_ns if self.t_last is None else max(self.t_last, stamp_ns)
+        self._drain(final=False)
+
+    def slave(self, stamp_ns: int, vals: tuple[float, ...], cmd_seq: int) -> None:
+        self.pending.append((stamp_ns, vals, cmd_seq))
+        if len(self.pending) > 64:
+            self._drain(final=False)
+
+    def _row(self, seq: int) -> np.ndarray | None:
+        if seq < 0 or seq > self.max_seq:
+            return None
+        i = seq % self.R
+        return self.ring_val[i] if self.ring_seq[i] == seq else None
+
+    def _drain(self, final: bool) -> None:
+        if self.t_first is None:
+            if final:
+                self.pending.clear()
+            return
+        while self.pending:
+            stamp, vals, j = self.pending[0]
+            if stamp < self.t_first:
+                self.pending.popleft()
+                continue
+            if stamp > self.t_last:
+                if final:
+                    self.pending.clear()
+                return
+            i = self.M
+            if not final and (i > self.max_seq or j > self.max_seq):
+                return  # wait for the master rows this slave row needs
+            self.pending.popleft()
+            self._process(i, vals, j)
+
+    def _process(self, i: int, vals: tuple[float, ...], j: int) -> None:
+        self.M += 1
+        if not all(math.isfinite(v) for v in vals[:2]):
+            self.slave_finite = False
+        q_s = np.asarray(vals[0:2])
+        b = self._buf
+        b[4].append(vals[4:6])
+        if j >= 0:
+            m = self._row(j)
+            if m is None:
+                if j <= self.max_seq and j > self.max_seq - self.R:
+                    m = np.full(6, np.nan)  # master row missing from the log: NaN as in exact
+                else:
+                    self.unaligned += 1
+            if m is not None:
+                b[0].append(m[0:2] - q_s)
+                b[2].append(math.hypot(m[2] - vals[2], m[3] - vals[3]))
+                b[3].append(m[4:6] - q_s)
+        mi = self._row(i)
+        if mi is not None or i <= self.max_seq:
+            d = (mi[0:2] if mi is not None else np.full(2, np.nan)) - q_s
+            b[1].append(d)
+            self.last_raw = (i, float(np.max(np.abs(d))))
+        if len(b[4]) >= self.BLOCK:
+            self._flush()
+
+    def _flush(self) -> None:
+        b = self._buf
+        for acc, rows in zip((self.aligned, self.raw, self.path, self.pred, self.effort), b, strict=True):  # noqa: E501
+            if rows:
+                acc.add(np.asarray(rows, dtype=np.float64).ravel())
+        self._buf = [[], [], [], [], []]
+
+    def result(self, finished: bool) -> dict[str, Any]:
+        self._drain(final=True)
+        self._flush()
+        n_q_m = self.max_seq + 1
+        n_common = min(n_q_m, self.M)
+        final = self.last_raw[1] if self.last_raw[0] == n_common - 1 else math.nan
+        master_finite = self.master_finite and self.n_master == n_q_m
+        finite = self.slave_finite and master_finite
+        al = self.aligned
+        aligned_max = (math.nan if al.any_nan else al.max_abs) if al.count else math.nan
+        stable = bool(finished and finite and al.count > 0 and aligned_max < STABLE_MAX_ERROR_RAD)
+        return {
+            "delay_aligned_rms_rad": al.rms(),
+            "delay_aligned_max_rad": aligned_max,
+            "raw_rms_rad": self.raw.rms(),
+            "final_error_rad": final,
+            "path_error_rms_m": self.path.rms(),
+            "prediction_rms_rad": self.pred.rms(),
+            "effort_rms_nm": self.effort.rms(),
+            "stable": stable,
+            "sim_duration_s": self.M * self.dt_s,
+            "unaligned_rows": self.unaligned,
+        }
+
+
+# --------------------------------------------------------------------------- delays
+
+
+class DelayAccumulator:
+    """Realized one-way delays of one direction, matched by ``seq`` (bounded memory).
+
+    Call :meth:`sent` and :meth:`delivered` in (approximately) log-time order; both
+    clocks must be the same (simulated time, or one host's monotonic clock).
+    """
+
+    def __init__(self, horizon_ns: int = 30 * NS_PER_S) -> None:
+        """Create an empty accumulator.
+
+        Args:
+            horizon_ns: A message still undelivered this long after it was sent is
+                counted as lost and forgotten [ns].
+        """
+        self.horizon_ns = horizon_ns
+        self.pending: dict[int, int] = {}
+        self._pending_order: deque[tuple[int, int]] = deque()
+        self.recent: dict[int, int] = {}
+        self._recent_order: deque[tuple[int, int]] = deque()
+        self.n_sent = 0
+        self.n_delivered = 0
+        self.duplicates = 0
+        self.reordered = 0
+        self.unmatched = 0  # delivered without a sent record
+        self.lost = 0
+        self.count = 0
+        self.sum_ns = 0
+        self.sumsq_ns = 0
+        self.min_ns: int | None = None
+        self.max_ns: int | None = None
+        self.hist = np.zeros(DELAY_HIST_MAX_NS // DELAY_BIN_NS, dtype=np.int64)
+        self.overflow: list[int] = []
+        self.negative = 0
+        self._max_seq = -1
+        self.t_last = 0
+
+    def sent(self, seq: int, t_ns: int) -> None:
+        """A message ``seq`` entered the channel at ``t_ns``."""
+        self.n_sent += 1
+        self.pending[seq] = t_ns
+        self._pending_order.append((t_ns, seq))
+        self.t_last = max(self.t_last, t_ns)
+        self._expire()
+
+    def delivered(self, seq: int, t_ns: int) -> int | None:
+        """A copy of ``seq`` left the channel at ``t_ns``; returns its delay [ns] or None."""
+        self.n_delivered += 1
+        self.t_last = max(self.t_last, t_ns)
+        if seq in self.recent:
+            self.duplicates += 1
+            return None
+        t0 = self.pending.pop(seq, None)
+        if t0 is None:
+            self.unmatched += 1
+            return None
+        self.recent[seq] = t_ns
+        self._recent_order.append((t_ns, seq))
+        if seq < self._max_seq:
+            self.reordered += 1
+        else:
+            self._max_seq = seq
+        d = t_ns - t0
+        self._add(d)
+        return d
+
+    def _add(self, d: int) -> None:
+        self.count += 1
+        self.sum_ns += d
+        self.sumsq_ns += d * d
+        self.min_ns = d if self.min_ns is None else min(self.min_ns, d)
+        self.max_ns = d if self.max_ns is None else max(self.max_ns, d)
+        if d < 0:
+            self.negative += 1
+            self.overflow.append(d)
+        elif d < DELAY_HIST_MAX_NS:
+            self.hist[d // DELAY_BIN_NS] += 1
+        else:
+            self.overflow.append(d)
+
+    def _expire(self) -> None:
+        limit = self.t_last - self.horizon_ns
+        po = self._pending_order
+        while po and po[0][0] < limit:
+            t, seq = po.popleft()
+            if self.pending.get(seq) == t:
+                del self.pending[seq]
+                self.lost += 1
+        ro = self._recent_order
+        while ro and ro[0][0] < limit:
+            t, seq = ro.popleft()
+            if self.recent.get(seq) == t:
+                del self.recent[seq]
+
+    def percentile_ns(self, p: float) -> float:
+        """Percentile ``p`` [%] of the delays, interpolated inside a histogram bin [ns]."""
+        if self.count == 0:
+            return math.nan
+        rank = p / 100.0 * (self.count - 1)
+        low = sorted(d for d in self.overflow if d < 0)
+        high = sorted(d for d in self.overflow if d >= DELAY_HIST_MAX_NS)
+        if rank < len(low):
+            return float(low[int(rank)])
+        r = rank - len(low)
+        cum = np.cumsum(self.hist)
+        inside = int(cum[-1])
+        if r >= inside:
+            k = int(r - inside)
+            return float(high[min(k, len(high) - 1)])
+        b = int(np.searchsorted(cum, r, side="right"))
+        before = int(cum[b - 1]) if b else 0
+        frac = (r - before + 0.5) / self.hist[b]
+        return float(b * DELAY_BIN_NS + min(frac, 1.0) * DELAY_BIN_NS)
+
+    def stats(self, in_flight_ns: int | None = None) -> dict[str, Any]:
+        """Mean, std, min, max, percentiles [s]; loss, duplicates, reordering.
+
+        Args:
+            in_flight_ns: Undelivered messages sent within this time before the end of
+                the log are "in flight" rather than lost (default: the largest delay seen).
+        """
+        window = self.max_ns if in_flight_ns is None else in_flight_ns
+        window = window if window is not None else self.horizon_ns
+        lost, in_flight = self.lost, 0
+        for t in self.pending.values():
+            if t >= self.t_last - window:
+                in_flight += 1
+            else:
+                lost += 1
+        out: dict[str, Any] = {
+            "sent": self.n_sent,
+            "delivered": self.n_delivered,
+            "count": self.count,
+            "lost": lost,
+            "in_flight_at_end": in_flight,
+            "loss_fraction": lost / (self.count + lost) if self.count + lost else None,
+            "duplicates": self.duplicates,
+            "reordered": self.reordered,
+            "reordered_fraction": self.reordered / self.count if self.count else None,
+            "unmatched": self.unmatched,
+        }
+        if self.count:
+            mean = self.sum_ns / self.count
+            var = max(self.sumsq_ns / self.count - mean * mean, 0.0)
+            out.update(
+                mean_s=mean / NS_PER_S,
+                std_s=math.sqrt(var) / NS_PER_S,
+                min_s=self.min_ns / NS_PER_S,
+                max_s=self.max_ns / NS_PER_S,
+                percentiles_s={
+                    f"p{p:g}": self.percentile_ns(p) / NS_PER_S for p in PERCENTILES
+                },
+                percentile_resolution_s=DELAY_BIN_NS / NS_PER_S,
+            )
+        return out
+
+    def histogram(self) -> tuple[np.ndarray, np.ndarray]:
+        """Non-empty range of the histogram: ``(bin_left_edges_s, counts)``."""
+        nz = np.nonzero(self.hist)[0]
+        if nz.size == 0:
+            return np.zeros(0), np.zeros(0, dtype=np.int64)
+        lo, hi = int(nz[0]), int(nz[-1]) + 1
+        return np.arange(lo, hi) * (DELAY_BIN_NS / NS_PER_S), self.hist[lo:hi].copy()
+
+
+def profile_moments(profile_desc: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Configured mean/std of a profile description (``common.channel.describe``)."""
+    if not profile_desc:
+        return {}
+    from common.channel import delay_moments, profile_from_dict  # noqa: PLC0415
+
+    try:
+        prof = profile_from_dict(profile_desc)
+    except Exception:  # foreign or newer description: show the spec only
+        return {"spec": profile_desc.get("spec")}
+    mean, std = delay_moments(prof.delay)
+    return {"spec": profile_desc.get("spec"), "mean_s": mean, "std_s": std}
+
+
+def redraw_delays(
+    profile: ChannelProfile, seed: int, direction: str, n: int, dt_ns: int, pair: str = "default"
+) -> np.ndarray:
+    """The drawn delay per message of a simulator run (``SimLog.m2s_delay_ns``), -1 if lost.
+
+    The simulator draws one message per period at ``k * dt_ns`` from streams seeded by
+    the run seed, independent of the control, so the same calls give the same numbers.
+    """
+    rngs = ChannelRngs.from_seed(seed, direction, pair)
+    state = ChannelState()
+    out = np.full(n, -1, dtype=np.int64)
+    for k in range(n):
+        res = draw_detailed(profile, state, k * dt_ns, rngs)
+        state = res.state
+        out[k] = -1 if res.lost else res.delay_ns[0]
+    return out
+
+
+def loop_timing(stamps_ns: np.ndarray, late_ns: np.ndarray, period_ns: int) -> dict[str, Any]:
+    """Loop period jitter and lateness of a station (or simulator) state stream."""
+    stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+    late_ns = np.asarray(late_ns, dtype=np.int64)
+    out: dict[str, Any] = {"periods": int(stamps_ns.size), "period_ns": period_ns}
+    if stamps_ns.size >= 2:
+        dt = np.diff(stamps_ns)
+        err = dt - period_ns
+        out.update(
+            period_mean_s=float(dt.mean()) / NS_PER_S,
+            period_std_s=float(dt.std()) / NS_PER_S,
+            period_error_p99_s=float(np.percentile(np.abs(err), 99)) / NS_PER_S,
+            period_error_max_s=float(np.max(np.abs(err))) / NS_PER_S,
+            overruns=int(np.sum(dt > 2 * period_ns)),
+        )
+    if late_ns.size:
+        out.update(
+            late_p50_s=float(np.percentile(late_ns, 50)) / NS_PER_S,
+            late_p99_s=float(np.percentile(late_ns, 99)) / NS_PER_S,
+            late_max_s=float(late_ns.max()) / NS_PER_S,
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- traces
+
+#: Marker of a message that was never delivered in a delay trace.
+LOST = -1
+
+
+@dataclass(frozen=True)
+class DelayTrace:
+    """Per-message one-way delays of one direction, in the simulator's message order.
+
+    Attributes:
+        delays_ns: Delay of message ``k`` (sent at period ``k``) [ns]; :data:`LOST` if
+            it never arrived (lost, or still in flight when the run ended).
+        dt_ns: Loop period [ns].
+        source: How it was obtained (``sim-log``, ``stations``).
+    """
+
+    delays_ns: np.ndarray
+    dt_ns: int
+    source: str
+
+    @property
+    def lost(self) -> int:
+        """Messages never delivered."""
+        return int(np.sum(self.delays_ns < 0))
+
+
+def sim_delay_trace(sent: Iterable[tuple[int, int]], delivered: Iterable[tuple[int, int]], n: int, dt_ns: int) -> DelayTrace:  # noqa: E501
+    """Delays of a simulator log: first delivery time minus send time, by seq.
+
+    Args:
+        sent: ``(seq, t_ns)`` of sent records.
+        delivered: ``(seq, t_ns)`` of delivered records.
+        n: Messages (periods) of the run.
+        dt_ns: Period [ns].
+    """
+    t_sent = np.full(n, -1, dtype=np.int64)
+    for seq, t in sent:
+        if 0 <= seq < n:
+            t_sent[seq] = t
+    out = np.full(n, LOST, dtype=np.int64)
+    for seq, t in delivered:
+        if 0 <= seq < n and out[seq] == LOST and t_sent[seq] >= 0:
+            out[seq] = t - t_sent[seq]
+    return DelayTrace(out, dt_ns, "sim-log")
+
+
+def station_delay_trace(
+    *,
+    sender_ticks_ns: np.ndarray,
+    sender_seq: np.ndarray,
+    receiver_ticks_ns: np.ndarray,
+    arrivals: Iterable[tuple[int, int]],
+    master_t0_ns: int,
+    dt_ns: int,
+    n: int,
+    receiver_is_master: bool,
+) -> DelayTrace:
+    """Per-message delays of a networked run, quantized to the simulator's period grid.
+
+    The simulator runs both stations on one grid ``k * dt`` (slave first, then master, in
+    a period). A station tick at nominal time ``s`` belongs to simulator period
+    ``ceil((s - master_t0) / dt)``. A message is consumed at the receiver's first tick
+    at or after its arrival. Its simulator delay is (consuming period - sending period)
+    ``* dt``, so the re-run consumes every message in the period the real run did.
+
+    Args:
+        sender_ticks_ns: Nominal tick time of each sent message (sender clock) [ns].
+        sender_seq: Seq of each sent message.
+        receiver_ticks_ns: Receiver's actual tick times, increasing [ns].
+        arrivals: ``(seq, arrival_ns)`` at the receiver.
+        master_t0_ns: Nominal time of the master's first tick [ns].
+        dt_ns: Period [ns].
+        n: Messages of the re-run (simulator periods).
+        receiver_is_master: Feedback (slave to master) if True.
+
+    Returns:
+        The trace indexed by simulator period of the sender.
+    """
+    send_period = np.ceil((np.asarray(sender_ticks_ns) - master_t0_ns) / dt_ns).astype(np.int64)
+    seq_to_period = dict(zip(np.asarray(sender_seq).tolist(), send_period.tolist(), strict=True))
+    ticks = np.asarray(receiver_ticks_ns, dtype=np.int64)
+    out = np.full(n, LOST, dtype=np.int64)
+    for seq, t_arr in arrivals:
+        k_send = seq_to_period.get(seq)
+        if k_send is None or not 0 <= k_send < n or out[k_send] != LOST:
+            continue
+        i = int(np.searchsorted(ticks, t_arr, side="left"))
+        if i >= len(ticks):
+            continue
+        k_recv = math.ceil((int(ticks[i]) - master_t0_ns) / dt_ns)
+        if receiver_is_master:
+            k_recv = max(k_recv, k_send)  # master runs after the slave in a period
+        else:
+            k_recv = max(k_recv, k_send + 1)
+        out[k_send] = (k_recv - k_send) * dt_ns
+    return DelayTrace(out, dt_ns, "stations")
+
+
+def trace_profile(trace: DelayTrace, bound_s: float | None = None) -> ChannelProfile:
+    """A profile that replays ``trace`` message by message in ``common.sim.run``.
+
+    Uses ``common.channel.ReplayDelay`` (per message index, honours loss) when it exists.
+    Otherwise a ``TraceDelay`` with one row per period, ``hold``, ``once``: the simulator
+    sends message ``k`` at exactly ``k * dt``, evaluates the trace at
+    ``(k * dt_ns) / 1e9`` and ``bisect`` finds row ``k`` (the row times are computed the
+    same way), so each message gets its own recorded delay. Lost messages get the
+    delay bound (they arrive after the run ends if the bound exceeds the remaining
+    time; otherwise they arrive late: see ``lost_replayed_late``). An extra row one period
+    after the end carries ``bound_s`` so ``delay_upper_bound_s`` (which tunes the
+    controllers) equals the recorded run's.
+
+    Args:
+        trace: Per-message delays.
+        bound_s: Delay bound of the recorded profile [s]; default the largest delay.
+    """
+    import common.channel as channel  # noqa: PLC0415
+
+    d = trace.delays_ns
+    known = d[d >= 0]
+    biggest = float(known.max()) / NS_PER_S if known.size else 0.0
+    bound = max(bound_s if bound_s is not None else biggest, biggest)
+    replay = getattr(channel, "ReplayDelay", None)
+    if replay is not None:
+        return ChannelProfile(delay=replay(tuple(int(x) for x in d), bound))
+    n = len(d)
+    times = tuple((k * trace.dt_ns) / NS_PER_S for k in range(n + 1))
+    delays = tuple(float(x) / NS_PER_S if x >= 0 else bound for x in d) + (bound,)
+    return ChannelProfile(
+        delay=TraceDelay(times, delays, "hold", "once", f"<recorded {trace.source}>"),
+        min_delay_s=0.0,
+    )
+
+
+def lost_replayed_late(trace: DelayTrace, bound_s: float) -> int:
+    """Lost messages that a ``TraceDelay`` replay would still deliver inside the run."""
+    d = trace.delays_ns
+    n = len(d)
+    k = np.nonzero(d < 0)[0]
+    end_ns = n * trace.dt_ns
+    return int(np.sum(k * trace.dt_ns + round(bound_s * NS_PER_S) < end_ns))
+
+
+def trace_csv(trace: DelayTrace, bound_s: float | None = None) -> str:
+    """The trace as ``t_s,delay_s`` CSV for ``teleop-sim --delay trace:FILE.csv,hold,once``.
+
+    Same rows as :func:`trace_profile`'s ``TraceDelay`` (``repr`` floats round-trip).
+    """
+    prof = trace_profile(trace, bound_s)
+    model = prof.delay
+    if not isinstance(model, TraceDelay):  # ReplayDelay available: still write the rows
+        d = trace.delays_ns
+        times = [(k * trace.dt_ns) / NS_PER_S for k in range(len(d))]
+        rows = zip(times, [x / NS_PER_S for x in d], strict=True)
+    else:
+        rows = zip(model.times_s, model.delays_s, strict=True)
+    return "t_s,delay_s\n" + "".join(f"{t!r},{v!r}\n" for t, v in rows)
+
+
+def compare_outputs(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Max and RMS absolute difference of equally named arrays (common length)."""
+    out: dict[str, Any] = {}
+    for key in a:
+        if key not in b:
+            continue
+        x, y = np.asarray(a[key], dtype=float), np.asarray(b[key], dtype=float)
+        n = min(len(x), len(y))
+        diff = np.abs(x[:n] - y[:n])
+        fin = np.isfinite(diff)
+        out[key] = {
+            "n": n,
+            "max_abs": float(diff[fin].max()) if fin.any() else None,
+            "rms": float(np.sqrt(np.mean(diff[fin] ** 2))) if fin.any() else None,
+            "bitwise_equal": bool(n > 0 and np.array_equal(x[:n], y[:n], equal_nan=True)),
+        }
+    return out
