@@ -36,7 +36,7 @@ Usage::
 
     teleop-netem [--listen tcp/127.0.0.1:7447] [--delay SPEC|FILE.toml]
                  [--delay-m2s SPEC] [--delay-s2m SPEC] [--seed N] [--pair P ...]
-                 [--record PATH.mcap]
+                 [--record PATH.mcap] [--security DIR (with --listen tls/HOST:PORT)]
     teleop-netem set --connect tcp/127.0.0.1:7447 [--pair P] [--direction both] --delay SPEC
 """
 
@@ -77,6 +77,7 @@ from common.channel import (
 )
 from common.errors import UserError
 from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, topics, validate_pair
+from netem.security import INSECURE_WARNING, apply_relay_security, is_tls, load_identity
 
 log = logging.getLogger("teleop-netem")
 
@@ -724,6 +725,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="Python GIL switch interval [s] (default %(default)s; CPython's is 0.005)",
     )
     p.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    p.add_argument(
+        "--security",
+        metavar="DIR",
+        help="mutual TLS with relay.pem/relay-key.pem/ca.pem of this teleop-certs directory "
+        "plus role-based access control (needs --listen tls/HOST:PORT); default: insecure",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -788,6 +795,12 @@ def _run(args: argparse.Namespace) -> int:
     for pair in args.pair:
         validate_pair(pair)
     conf = zenoh_config("router", listen=listen, path=args.zenoh_config)
+    if args.security is not None:
+        if not is_tls(listen):
+            raise UserError(f"--security needs --listen tls/HOST:PORT, got {listen!r}")
+        apply_relay_security(conf, load_identity(args.security, "relay"), pairs=args.pair)
+    elif not is_tls(listen):
+        log.warning("%s (%s)", INSECURE_WARNING, listen)
     recorder = None
     if args.record:
         from common.recorder import ThreadedRecorder

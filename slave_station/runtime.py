@@ -32,6 +32,12 @@ import zenoh
 
 from common.errors import UserError
 from netem.relay import DEFAULT_LISTEN, set_timer_slack_ns, validate_endpoint, zenoh_config
+from netem.security import (
+    INSECURE_WARNING,
+    has_client_certificate,
+    is_tls,
+    station_config_path,
+)
 
 NS_PER_S = 1_000_000_000
 # A period whose length differs from nominal by more than this is "outside tolerance". [ns]
@@ -90,13 +96,51 @@ def add_station_arguments(p: argparse.ArgumentParser) -> None:
         help="configuration override (repeatable)",
     )
     p.add_argument("--rate-hz", type=positive_float, help="loop rate [Hz] (default: config)")
-    p.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    p.add_argument(
+        "--zenoh-config",
+        action=_ZenohConfigAction,
+        help="zenoh JSON5 config file (TLS keys etc.)",
+    )
+    p.add_argument(
+        "--security",
+        action=_ZenohConfigAction,
+        metavar="DIR",
+        help="mutual TLS with the identity ROLE.json5 of this teleop-certs directory "
+        "(connect with tls/HOST:PORT); default: insecure plain tcp",
+    )
     p.add_argument(
         "--rt-priority",
         type=int,
         default=0,
         help="SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE; 0 = off, default)",
     )
+
+
+class _ZenohConfigAction(argparse.Action):
+    """``--zenoh-config FILE`` or ``--security DIR`` (one of them): both set ``zenoh_config``.
+
+    ``--security DIR`` names the station's mTLS config ``DIR/ROLE.json5`` written by
+    ``teleop-certs``, ROLE from the program name (``teleop-master`` -> ``master``).
+    """
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        if getattr(namespace, "_zenoh_config_from", None) not in (None, option_string):
+            raise UserError("--security and --zenoh-config are mutually exclusive")
+        namespace._zenoh_config_from = option_string
+        path = str(values)
+        if option_string == "--security":
+            role = parser.prog.removeprefix("teleop-")
+            path = station_config_path(path, role)
+            if not os.path.isfile(path):
+                raise UserError(f"--security: no {path} (run teleop-certs --stations {role},...)")
+            namespace.security = str(values)
+        namespace.zenoh_config = path
 
 
 def client_config(endpoint: str, path: str | None = None) -> zenoh.Config:
@@ -111,6 +155,8 @@ def client_config(endpoint: str, path: str | None = None) -> zenoh.Config:
     """
     validate_endpoint(endpoint)
     conf = zenoh_config("client", connect=endpoint, path=path)
+    if has_client_certificate(conf) and not is_tls(endpoint):
+        raise UserError(f"a TLS identity needs a tls/HOST:PORT endpoint, got {endpoint!r}")
     conf.insert_json5("connect/timeout_ms", "-1")
     conf.insert_json5(
         "connect/retry",
@@ -134,6 +180,9 @@ def open_session(
     Returns:
         The session, or None if ``stop`` was set first.
     """
+    endpoints = json.loads(conf.get_json("connect/endpoints"))
+    if not all(is_tls(e) for e in endpoints):
+        print(f"warning: {INSECURE_WARNING} ({', '.join(endpoints)})", file=sys.stderr, flush=True)
     box: dict[str, Any] = {}
     done = threading.Event()
 

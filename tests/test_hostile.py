@@ -1,0 +1,340 @@
+"""Hostile payloads at the stations' receive paths: property sweeps over seeded generators.
+
+The pipeline under test is the one the stations run per received sample: CDR decode
+(``MessageError`` = counted as malformed), then ``slave_receive`` / ``check_command`` for
+commands and ``master_receive`` for feedback. Properties: nothing but ``MessageError``
+escapes a decoder, nothing escapes the cores, every rejection is counted exactly once, an
+accepted message is finite, in range, newer than the last and fresh.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from common.config import Config
+from common.core import (
+    AppliedCommand,
+    check_command,
+    master_init,
+    master_receive,
+    slave_apply,
+    slave_init,
+    slave_receive,
+)
+from common.messages import (
+    CDR_LE_HEADER,
+    Command,
+    Feedback,
+    MasterState,
+    MessageError,
+    RelayRecord,
+    SlaveState,
+)
+from common.setup import master_params, slave_params
+
+SEEDS = range(8)
+N = 400
+REASONS = {"non-finite", "out-of-range", "not-newer", "foreign-epoch", "too-old", "from-future"}
+T0 = 10_000_000_000_000  # local receive clock [ns]
+SPECIAL = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e30, 5e-324, -0.0, 0.0, 1.0])
+MESSAGE_TYPES = (Command, Feedback, MasterState, SlaveState, RelayRecord)
+
+
+@pytest.fixture(scope="module")
+def sp():
+    return slave_params(Config())
+
+
+@pytest.fixture(scope="module")
+def mp():
+    return master_params(Config(), (0.5, 0.5))
+
+
+def hostile_bytes(rng: np.random.Generator, cls: type) -> object:
+    """One hostile payload for ``cls.decode``: bytes, wrong schema, wrong type, oversize ..."""
+    size = cls.SPEC.size
+    kind = rng.integers(9)
+    if kind == 0:  # random bytes, random length
+        return rng.bytes(int(rng.integers(0, 2 * size)))
+    if kind == 1:  # random bytes, right length (header almost surely wrong)
+        return rng.bytes(size)
+    if kind == 2:  # right header, random body: arbitrary floats (NaN, inf ...) and ints
+        return CDR_LE_HEADER + rng.bytes(size - len(CDR_LE_HEADER))
+    if kind == 3:  # another message type's valid bytes (wrong schema)
+        other = MESSAGE_TYPES[int(rng.integers(len(MESSAGE_TYPES)))]
+        return CDR_LE_HEADER + rng.bytes(other.SPEC.size - len(CDR_LE_HEADER))
+    if kind == 4:  # oversize
+        return CDR_LE_HEADER + rng.bytes(int(rng.integers(size + 1, 1 << 20)))
+    if kind == 5:  # truncated
+        return CDR_LE_HEADER + rng.bytes(int(rng.integers(0, size - len(CDR_LE_HEADER))))
+    if kind == 6:  # big-endian CDR header, right length
+        return b"\x00\x00\x00\x00" + rng.bytes(size - 4)
+    if kind == 7:  # wrong Python types
+        return [None, "text", 12, 1.5, ["x"], {"a": 1}, object()][int(rng.integers(7))]
+    return bytearray(CDR_LE_HEADER + rng.bytes(size - len(CDR_LE_HEADER)))
+
+
+def decode_or_none(cls: type, data: object):
+    try:
+        return cls.decode(data)
+    except MessageError:
+        return None
+
+
+def applied(cmd: Command) -> AppliedCommand:
+    return AppliedCommand(
+        cmd.epoch,
+        cmd.seq,
+        cmd.stamp_ns,
+        cmd.tau_nm,
+        cmd.q_ref_rad,
+        cmd.dq_ref_rad_s,
+        cmd.kp_nm_per_rad,
+        cmd.kd_nms_per_rad,
+        cmd.flags,
+    )
+
+
+def vec(rng: np.random.Generator, scale: float) -> tuple[float, float]:
+    """Mostly plausible values, sometimes NaN/inf/huge."""
+    out = []
+    for _ in range(2):
+        if rng.random() < 0.15:
+            out.append(float(SPECIAL[rng.integers(len(SPECIAL))]))
+        else:
+            out.append(float(rng.normal(0.0, scale)))
+    return (out[0], out[1])
+
+
+def hostile_command(rng: np.random.Generator, t_ns: int, last_seq: int, epoch: int) -> Command:
+    """A well-formed command with hostile content: bad values, replayed or future seqs/stamps."""
+    r = rng.random()
+    if r < 0.3:
+        seq = last_seq + 1
+    elif r < 0.5:
+        seq = max(0, last_seq - int(rng.integers(0, 50)))  # replayed / out of order
+    elif r < 0.6:
+        seq = int(rng.integers(0, 1 << 63)) * 2 + int(rng.integers(2))  # up to 2**64 - 1
+    else:
+        seq = last_seq + int(rng.integers(1, 1000))
+    r = rng.random()
+    if r < 0.7:
+        stamp = t_ns - int(rng.integers(0, 50_000_000))
+    elif r < 0.8:
+        stamp = t_ns - int(rng.integers(1, 1 << 62))  # stale
+    elif r < 0.9:
+        stamp = t_ns + int(rng.integers(1, 1 << 62))  # future
+    else:
+        stamp = int(rng.integers(-(1 << 63), 1 << 63))
+    ep = epoch if rng.random() < 0.8 else int(rng.integers(1, 1 << 63))
+    return Command(
+        stamp_ns=stamp,
+        epoch=ep,
+        seq=seq,
+        tau_nm=vec(rng, 2.0),
+        q_ref_rad=vec(rng, 1.0),
+        dq_ref_rad_s=vec(rng, 5.0),
+        kp_nm_per_rad=tuple(abs(v) for v in vec(rng, 100.0)),
+        kd_nms_per_rad=vec(rng, 5.0),
+        flags=int(rng.integers(0, 1 << 63)),
+    )
+
+
+# --------------------------------------------------------------------------- decoders
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_decoders_raise_only_message_error(cls, seed):
+    rng = np.random.default_rng([seed, 1])
+    for _ in range(N):
+        data = hostile_bytes(rng, cls)
+        try:
+            msg = cls.decode(data)
+        except MessageError as exc:
+            reason = str(exc)
+            msg = None
+        if msg is None:
+            assert "\n" not in reason  # one-line reason for the log
+            continue
+        # accepted: exactly the right size with the little-endian CDR header
+        assert isinstance(data, bytes | bytearray)
+        assert len(data) == cls.SPEC.size
+        assert bytes(data[:4]) == CDR_LE_HEADER
+        assert cls.decode(msg.encode()) == msg or _has_nan(msg)
+
+
+def _has_nan(msg) -> bool:
+    for v in msg.__dict__.values():
+        items = v if isinstance(v, tuple) else (v,)
+        if any(isinstance(x, float) and math.isnan(x) for x in items):
+            return True
+    return False
+
+
+def test_encode_rejects_out_of_range_fields():
+    good = Command(0, 1, 2, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (0.1, 0.1), 0)
+    for bad in (
+        {"seq": -1},
+        {"seq": 1 << 64},
+        {"stamp_ns": 1 << 63},
+        {"tau_nm": (1.0,)},
+        {"tau_nm": ("a", 1.0)},
+        {"epoch": 1.5},
+    ):
+        fields = {**good.__dict__, **bad}
+        with pytest.raises(MessageError):
+            Command(**fields).encode()
+
+
+# --------------------------------------------------------------------------- slave
+
+
+def run_slave(sp, payloads, t_ns_of):
+    """The slave station's receive path; returns (state, malformed, accepted, reasons)."""
+    state = slave_init(sp, (0.0, 0.0))
+    malformed = 0
+    accepted = []
+    reasons: dict[str, int] = {}
+    for i, data in enumerate(payloads):
+        t = t_ns_of(i)
+        cmd = decode_or_none(Command, data)
+        if cmd is None:
+            malformed += 1
+            continue
+        ac = applied(cmd)
+        before = state
+        expected = check_command(sp, before, ac, t)
+        state, reason = slave_receive(sp, state, ac, t)
+        assert reason == expected
+        if reason:
+            assert reason in REASONS
+            assert state.rejected == before.rejected + 1
+            reasons[reason] = reasons.get(reason, 0) + 1
+            continue
+        assert state.rejected == before.rejected
+        accepted.append((before, ac, t))
+        # the station hands the command to the playout buffer, then slave_apply; applying at
+        # once is the strictest case for the "not-newer" check
+        state = slave_apply(state, ac, t)
+    return state, malformed, accepted, reasons
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_slave_counts_every_hostile_command(sp, seed):
+    rng = np.random.default_rng([seed, 2])
+    epoch = 77
+    payloads = []
+    last_seq = 0
+    for i in range(N):
+        t = T0 + i * 1_000_000
+        if rng.random() < 0.4:
+            payloads.append(hostile_bytes(rng, Command))
+        else:
+            cmd = hostile_command(rng, t, last_seq, epoch)
+            last_seq = max(last_seq, min(cmd.seq, 1 << 40))
+            try:
+                payloads.append(cmd.encode())
+            except MessageError:
+                payloads.append(b"")
+    state, malformed, accepted, reasons = run_slave(sp, payloads, lambda i: T0 + i * 1_000_000)
+    assert malformed + len(accepted) + sum(reasons.values()) == len(payloads)
+    assert dict(state.reject_reasons) == reasons
+    assert state.rejected == sum(reasons.values())
+    for before, ac, t in accepted:
+        values = (*ac.tau, *ac.q_ref, *ac.dq_ref, *ac.kp, *ac.kd)
+        assert all(math.isfinite(v) for v in values)
+        assert all(abs(v) <= sp.max_command_torque_nm for v in ac.tau)
+        assert all(abs(v) <= sp.max_command_angle_rad for v in ac.q_ref)
+        assert abs(t - ac.stamp_ns) <= sp.max_command_age_ns
+        if before.cmd is not None and before.cmd.epoch == ac.epoch:
+            assert ac.seq > before.cmd.seq
+    assert reasons, "the generator should produce rejections"
+
+
+def test_slave_replay_and_reorder_are_rejected(sp):
+    base = dict(
+        epoch=5,
+        tau_nm=(0.0, 0.0),
+        q_ref_rad=(0.1, 0.1),
+        dq_ref_rad_s=(0.0, 0.0),
+        kp_nm_per_rad=(10.0, 10.0),
+        kd_nms_per_rad=(1.0, 1.0),
+        flags=0,
+    )
+    seqs = [1, 2, 3, 3, 2, 10, 4, 11]
+    payloads = [Command(stamp_ns=T0, seq=s, **base).encode() for s in seqs]
+    state, malformed, accepted, reasons = run_slave(sp, payloads, lambda i: T0)
+    assert [ac.seq for _, ac, _ in accepted] == [1, 2, 3, 10, 11]
+    assert reasons == {"not-newer": 3}
+    assert malformed == 0
+    stale = Command(stamp_ns=T0 - sp.max_command_age_ns - 1, seq=12, **base)
+    future = Command(stamp_ns=T0 + sp.max_command_age_ns + 1, seq=13, **base)
+    assert check_command(sp, state, applied(stale), T0) == "too-old"
+    assert check_command(sp, state, applied(future), T0) == "from-future"
+
+
+def test_hostile_receive_is_cheap(sp):
+    """Rejecting a payload costs microseconds: a flood of garbage cannot stall a 1 kHz loop."""
+    rng = np.random.default_rng(123)
+    payloads = [hostile_bytes(rng, Command) for _ in range(2000)]
+    payloads += [
+        hostile_command(rng, T0, 0, 1).encode() if i % 2 else b"\x00" * 10_000 for i in range(2000)
+    ]
+    t_start = time.perf_counter()
+    run_slave(sp, payloads, lambda i: T0)
+    per_message_s = (time.perf_counter() - t_start) / len(payloads)
+    assert per_message_s < 100e-6, per_message_s
+
+
+# --------------------------------------------------------------------------- master
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_master_counts_every_hostile_feedback(mp, seed):
+    rng = np.random.default_rng([seed, 3])
+    state = master_init(mp, (0.0, 0.0))
+    malformed = accepted = 0
+    for _ in range(N):
+        if rng.random() < 0.4:
+            data = hostile_bytes(rng, Feedback)
+        else:
+            seq = int(rng.integers(0, 1 << 63)) if rng.random() < 0.1 else int(rng.integers(0, N))
+            fb = Feedback(
+                stamp_ns=int(rng.integers(-(1 << 63), 1 << 63)),
+                epoch=int(rng.choice([9, 9, 9, int(rng.integers(1, 1 << 63))])),
+                seq=seq,
+                cmd_seq=int(rng.integers(-1, 1 << 40)),
+                cmd_stamp_ns=int(rng.integers(-(1 << 63), 1 << 63)),
+                cmd_epoch=int(rng.integers(0, 1 << 63)),
+                q_rad=vec(rng, 1.0),
+                dq_rad_s=vec(rng, 5.0),
+                tau_nm=vec(rng, 2.0),
+                flags=int(rng.integers(0, 1 << 63)),
+            )
+            data = fb.encode()
+        fb = decode_or_none(Feedback, data)
+        if fb is None:
+            malformed += 1
+            continue
+        before = state
+        state, ok = master_receive(state, fb.epoch, fb.seq, fb.cmd_seq, fb.q_rad, fb.dq_rad_s)
+        if ok:
+            accepted += 1
+            assert state.rejected == before.rejected
+            assert all(math.isfinite(v) for v in (*state.p_d, *state.w_d))
+            assert fb.epoch != before.fb_epoch or fb.seq > before.fb_seq
+        else:
+            assert state.rejected == before.rejected + 1
+    assert malformed + accepted + state.rejected == N
+    assert state.rejected > 0
+
+
+def test_cdr_header_constant_is_little_endian():
+    assert CDR_LE_HEADER == b"\x00\x01\x00\x00"
+    assert struct.calcsize("<q") == 8
