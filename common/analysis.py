@@ -735,3 +735,77 @@ def compare_outputs(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) ->
             "bitwise_equal": bool(n > 0 and np.array_equal(x[:n], y[:n], equal_nan=True)),
         }
     return out
+
+
+# --------------------------------------------------------------------------- slave replay
+
+
+class SlaveRejections:
+    """Re-run the slave's receive path of a simulator log to count rejected commands.
+
+    ``common.simlog`` records ``SlaveState.rejected_total = 0``; the simulator's summary
+    key ``rejected_commands`` is the slave core's counter. The receive path
+    (``slave_receive`` -> ``PlayoutBuffer`` -> ``slave_apply`` -> ``slave_step``) depends
+    only on the delivered commands and the logged joint state, so running the same
+    functions on the logged inputs gives the same count.
+    """
+
+    def __init__(self, config: Any) -> None:
+        """Start from the slave state of a run of ``config`` (a ``common.config.Config``)."""
+        from common.core import PlayoutBuffer, slave_init  # noqa: PLC0415
+        from common.setup import slave_params  # noqa: PLC0415
+
+        self.sp = slave_params(config)
+        self.dt_ns = round(config.run.dt_s * NS_PER_S)
+        self.playout = PlayoutBuffer(self.dt_ns, round(config.receiver.jitter_buffer_s * NS_PER_S))
+        self._q0: tuple[float, float] | None = None
+        self.ss: Any = None
+        self._init = slave_init
+        self.deliveries: deque[tuple[int, Any]] = deque()
+        self.states: deque[tuple[int, tuple[float, float], tuple[float, float]]] = deque()
+
+    def delivered(self, t_ns: int, cmd: Any) -> None:
+        """A ``Command`` delivered at ``t_ns``."""
+        from common.core import AppliedCommand  # noqa: PLC0415
+
+        ac = AppliedCommand(
+            cmd.epoch,
+            cmd.seq,
+            cmd.stamp_ns,
+            cmd.tau_nm,
+            cmd.q_ref_rad,
+            cmd.dq_ref_rad_s,
+            cmd.kp_nm_per_rad,
+            cmd.kd_nms_per_rad,
+            cmd.flags,
+        )
+        self.deliveries.append((t_ns, ac))
+        self._run(t_ns - 1)
+
+    def state(self, t_ns: int, q: tuple[float, float], dq: tuple[float, float]) -> None:
+        """A ``SlaveState`` at period time ``t_ns``."""
+        self.states.append((t_ns, q, dq))
+        self._run(t_ns - 1)
+
+    def _run(self, up_to_ns: int | None) -> None:
+        """Process periods strictly before ``up_to_ns`` (ties may still be in flight)."""
+        from common.core import slave_apply, slave_receive, slave_step  # noqa: PLC0415
+
+        while self.states and (up_to_ns is None or self.states[0][0] <= up_to_ns):
+            t, q, dq = self.states.popleft()
+            if self.ss is None:
+                self.ss = self._init(self.sp, q)
+            while self.deliveries and self.deliveries[0][0] <= t:
+                _, ac = self.deliveries.popleft()
+                self.ss, reason = slave_receive(self.sp, self.ss, ac, t)
+                if not reason:
+                    self.playout.push(ac.seq, ac, t)
+            due = self.playout.pop_due(t)
+            if due is not None:
+                self.ss = slave_apply(self.ss, due, t)
+            self.ss, _ = slave_step(self.sp, self.ss, t, q, dq)
+
+    def result(self) -> int:
+        """Rejected commands."""
+        self._run(None)
+        return 0 if self.ss is None else int(self.ss.rejected)

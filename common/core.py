@@ -37,6 +37,8 @@ from common.messages import FEEDBACK_FLAG_TORQUE_LIMITED, FEEDBACK_FLAG_WATCHDOG
 
 Pair = tuple[float, float]
 ZERO: Pair = (0.0, 0.0)
+# Without a valid command for this many watchdog periods, the transit baseline resets. [-]
+REBASELINE_WATCHDOGS = 10
 # Velocity references beyond this are out of range. [rad/s]
 MAX_COMMAND_SPEED_RAD_S = 100.0
 
@@ -290,6 +292,9 @@ class SlaveCoreState(NamedTuple):
     q_hold: Pair  # position held by the watchdog [rad]
     rejected: int  # total rejected commands
     reject_reasons: tuple[tuple[str, int], ...]  # (reason, count), first-seen order
+    # Smallest receive-time-minus-stamp seen for the current master epoch (clock offset
+    # plus minimum delay; the hosts' clocks need not agree), None before the first. [ns]
+    transit_min_ns: int | None = None
 
 
 def slave_init(params: SlaveParams, q0: Pair, dq0: Pair = ZERO) -> SlaveCoreState:
@@ -305,6 +310,7 @@ def slave_init(params: SlaveParams, q0: Pair, dq0: Pair = ZERO) -> SlaveCoreStat
         q_hold=q0,
         rejected=0,
         reject_reasons=(),
+        transit_min_ns=None,
     )
 
 
@@ -324,7 +330,10 @@ def check_command(
 
     Reasons: ``non-finite``, ``out-of-range``, ``not-newer`` (seq not above the newest
     applied of the same master epoch), ``foreign-epoch`` (another master while the current
-    one is alive), ``too-old`` (older than ``max_command_age``), ``from-future``.
+    one is alive), ``too-old`` / ``from-future``: the command's transit time
+    ``t_ns - stamp_ns`` exceeds the smallest one seen from this master by more than
+    ``max_command_age`` (resp. undercuts it by as much). Comparing transit times, not
+    stamps, makes the check independent of the offset between the two hosts' clocks.
     """
     values = (*cmd.tau, *cmd.q_ref, *cmd.dq_ref, *cmd.kp, *cmd.kd)
     for v in values:
@@ -350,11 +359,13 @@ def check_command(
                 return "not-newer"
         elif not state.holding:
             return "foreign-epoch"
-    age_ns = t_ns - cmd.stamp_ns
-    if age_ns > params.max_command_age_ns:
-        return "too-old"
-    if age_ns < -params.max_command_age_ns:
-        return "from-future"
+    transit_min = state.transit_min_ns
+    if transit_min is not None and (current is None or cmd.epoch == current.epoch):
+        age_ns = (t_ns - cmd.stamp_ns) - transit_min
+        if age_ns > params.max_command_age_ns:
+            return "too-old"
+        if age_ns < -params.max_command_age_ns:
+            return "from-future"
     return ""
 
 
@@ -382,6 +393,12 @@ def slave_receive(
             ),
             reason,
         )
+    transit = t_ns - cmd.stamp_ns
+    current = state.cmd
+    if state.transit_min_ns is None or (current is not None and cmd.epoch != current.epoch):
+        return state._replace(transit_min_ns=transit), ""
+    if transit < state.transit_min_ns:
+        return state._replace(transit_min_ns=transit), ""
     return state, ""
 
 
@@ -403,6 +420,7 @@ def slave_apply(state: SlaveCoreState, cmd: AppliedCommand, t_ns: int) -> SlaveC
         state.q_hold,
         state.rejected,
         state.reject_reasons,
+        state.transit_min_ns,
     )
 
 
@@ -427,7 +445,13 @@ def slave_step(
     """
     dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_prev, dq)
     cmd = state.cmd
-    fresh = cmd is not None and t_ns - state.cmd_received_ns <= params.watchdog_ns
+    since_ns = t_ns - state.cmd_received_ns
+    fresh = cmd is not None and since_ns <= params.watchdog_ns
+    transit_min = state.transit_min_ns
+    if cmd is not None and since_ns > REBASELINE_WATCHDOGS * params.watchdog_ns:
+        # No valid command for a long time (master gone, or a wrong baseline rejecting
+        # everything): the next valid command sets a new transit-time baseline.
+        transit_min = None
     holding = state.holding
     q_hold = state.q_hold
     if fresh and holding:
@@ -468,5 +492,6 @@ def slave_step(
         q_hold,
         state.rejected,
         state.reject_reasons,
+        transit_min,
     )
     return new, SlaveOutput(tau, tau_hat, echo[0], echo[1], echo[2], flags)

@@ -96,6 +96,65 @@ def _loop_fraction(stamps: np.ndarray, period_ns: int) -> float:
     return float(np.mean(np.abs(e) <= TOLERANCE_NS))
 
 
+def _ids(path: Path, topic: str) -> dict[tuple[int, int], int]:
+    """(epoch, seq) of every message on ``topic`` -> its log time [ns] (first copy)."""
+    ids: dict[tuple[int, int], int] = {}
+    for r in iter_records(path, [topic]):
+        m = decode_record(r.topic, r.data, r.schema_name)
+        ids.setdefault((m.epoch, m.seq), r.log_time_ns)
+    return ids
+
+
+def message_accounting(out: Path, pair: str, margin_ns: int = 20_000_000) -> dict[str, Any]:
+    """Messages per hop, from the three logs: what was sent, what arrived, what is missing.
+
+    Hops: master -> relay and relay -> slave (``m2s``), slave -> relay and relay -> master
+    (``s2m``). A release only counts for the downstream hop if it left the relay while the
+    receiver's loop was running (its first to its last period, minus ``margin_ns``), since
+    the demo stops the slave while commands are still held. Messages the profile dropped
+    never leave the relay, so they are not counted as lost.
+
+    Args:
+        out: Run folder with ``master.mcap``, ``slave.mcap``, ``relay.mcap``.
+        pair: Station pair.
+        margin_ns: Guard before a receiver's last period. [ns]
+
+    Returns:
+        ``{"m2s": {...}, "s2m": {...}, "lost_total": n}``; each direction has ``sent``,
+        ``relay_in``, ``lost_to_relay``, ``relay_out``, ``received``, ``lost_from_relay``.
+    """
+    k = keys(pair)
+    relay_path = out / "relay.mcap"
+    master_path, slave_path = out / "master.mcap", out / "slave.mcap"
+    result: dict[str, Any] = {}
+    lost_total = 0
+    for direction, sender, receiver, sent_key, deliv_key, rx_state in (
+        ("m2s", master_path, slave_path, k.m2s_sent, k.m2s_delivered, k.slave_state),
+        ("s2m", slave_path, master_path, k.s2m_sent, k.s2m_delivered, k.master_state),
+    ):
+        sent = _ids(sender, sent_key)
+        relay_in = _ids(relay_path, sent_key)
+        relay_out = _ids(relay_path, deliv_key)
+        received = _ids(receiver, deliv_key)
+        stamps = [r.log_time_ns for r in iter_records(receiver, [rx_state])]
+        lo, hi = (min(stamps), max(stamps) - margin_ns) if stamps else (0, -1)
+        due = {i for i, t in relay_out.items() if lo <= t <= hi}
+        up = len(set(sent) - set(relay_in))
+        down = len(due - set(received))
+        lost_total += up + down
+        result[direction] = {
+            "sent": len(sent),
+            "relay_in": len(relay_in),
+            "lost_to_relay": up,
+            "relay_out": len(relay_out),
+            "relay_out_while_receiving": len(due),
+            "received": len(received),
+            "lost_from_relay": down,
+        }
+    result["lost_total"] = lost_total
+    return result
+
+
 def summarize(out: Path, pair: str, dt_s: float, wall_s: float) -> dict[str, Any]:
     """Metrics of one run from the three logs in ``out``."""
     k = keys(pair)
@@ -157,6 +216,8 @@ def summarize(out: Path, pair: str, dt_s: float, wall_s: float) -> dict[str, Any
             if "timing" in meta:
                 summary[f"{role}_timing"] = json.loads(meta["timing"]["json"])
     summary["slave_rejected_total"] = int(ss[-1].rejected_total)
+    summary["messages"] = message_accounting(out, pair)
+    summary["lost_messages"] = summary["messages"]["lost_total"]
     return summary
 
 
@@ -177,6 +238,10 @@ def run(args: argparse.Namespace) -> int:
         str(args.seed),
         "--record",
         str(out / "relay.mcap"),
+        # BLOCK as the stations: DROP lost a few releases under CPU load (zenoh.md Sec. 5.2);
+        # both consumers are this demo's own stations, so a stuck one is not a concern here.
+        "--congestion",
+        "block",
     ]
     common = ["--connect", args.listen, "--pair", args.pair, "--robot", args.robot]
     for s in args.set:

@@ -68,6 +68,9 @@ from slave_station.runtime import (
     timing_line,
 )
 
+# Shared with the slave; belongs in slave_station.runtime (owned elsewhere at the moment).
+from slave_station.station import wait_for_relay
+
 NAME = "teleop-master"
 
 
@@ -205,8 +208,11 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         sub = session.declare_subscriber(k.s2m_delivered, inbox.on_sample)
         pub = session.declare_publisher(
             k.m2s_sent,
+            # BLOCK: DROP gave up after zenoh's 1 ms wait_before_drop while the TX thread
+            # was starved by CPU load (215 of 10,000 commands lost on one run); express: no
+            # batching delay on a 1 kHz stream (zenoh.md Sec. 5.1-5.2).
             express=True,
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK,
             encoding=zenoh.Encoding.APPLICATION_CDR,
         )
         token = session.liveliness().declare_token(f"teleop/{pair}/@live/master")
@@ -215,6 +221,13 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
             if not stop.is_set():
                 print(f"error: no slave appeared within {args.wait_for_slave_s} s", file=sys.stderr)
                 rc = 1
+            return rc
+        # The slave's token can be routed before the relay subscribes (see wait_for_relay).
+        if not wait_for_relay(
+            pub,
+            stop,
+            lambda: _say(f"slave present; waiting for the relay to subscribe {k.m2s_sent}"),
+        ):
             return rc
         _say(
             f"slave present; running {config.run.method} on {config.run.reference} "

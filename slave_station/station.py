@@ -33,6 +33,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -102,6 +103,37 @@ class CommandInbox:
         self.items.append((t, data, cmd))
 
 
+def wait_for_relay(
+    pub: zenoh.Publisher, stop: threading.Event, on_wait: Callable[[], None], timeout_s: float = 0.0
+) -> bool:
+    """Block until ``pub`` has a matching subscriber: the relay's ``teleop/*/DIR/sent``.
+
+    The relay's router accepts clients before its subscribers are declared; whatever a
+    station publishes in that window (up to ~0.3 s on a loaded host) has no route and is
+    silently discarded, and the stations already see each other's liveliness tokens.
+
+    Args:
+        pub: The station's ``.../sent`` publisher.
+        stop: Set by the signal handler.
+        on_wait: Called once if no subscriber matched within 0.2 s.
+        timeout_s: Give up after this long [s]; 0 = wait until ``stop``.
+
+    Returns:
+        Whether a subscriber matched (False: stopped or timed out).
+    """
+    t_end = time.monotonic() + timeout_s if timeout_s > 0 else float("inf")
+    t_say = time.monotonic() + 0.2
+    said = False
+    while not pub.matching_status.matching:
+        if stop.is_set() or time.monotonic() > t_end:
+            return False
+        if not said and time.monotonic() > t_say:
+            on_wait()
+            said = True
+        stop.wait(0.005)
+    return True
+
+
 def run(args: Any, config: Config) -> int:
     """Run the station until the duration ends or a signal arrives."""
     pair = validate_pair(args.pair)
@@ -157,10 +189,23 @@ def run(args: Any, config: Config) -> int:
         sub = session.declare_subscriber(k.m2s_delivered, inbox.on_sample)
         pub = session.declare_publisher(
             k.s2m_sent,
+            # BLOCK: DROP gave up after zenoh's 1 ms wait_before_drop while the TX thread
+            # was starved by CPU load (215 of 10,000 feedback lost on one run); express: no
+            # batching delay on a 1 kHz stream (zenoh.md Sec. 5.1-5.2).
             express=True,
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK,
             encoding=zenoh.Encoding.APPLICATION_CDR,
         )
+        if not wait_for_relay(
+            pub,
+            stop,
+            lambda: print(
+                f"{NAME}: connected; waiting for the relay to subscribe {k.s2m_sent} ...",
+                file=sys.stderr,
+                flush=True,
+            ),
+        ):
+            return 0
         token = session.liveliness().declare_token(f"teleop/{pair}/@live/slave")
         master_seen = threading.Event()
 

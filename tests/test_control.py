@@ -10,6 +10,7 @@ from common.controllers import make_controller
 from common.core import (
     AppliedCommand,
     PlayoutBuffer,
+    check_command,
     slave_apply,
     slave_init,
     slave_receive,
@@ -279,3 +280,21 @@ def test_playout_buffer_releases_in_order_after_constant_delay():
 
 def test_robot_for_controller_defaults_is_pantograph():
     assert make_robot("pantograph").kind == "pantograph"
+
+
+def test_command_age_is_independent_of_the_clock_offset_between_hosts():
+    """Stamps from another host's clock (here 5000 s apart) are fine; a command that took
+    max_command_age longer than the fastest one is stale."""
+    sp = slave_params(Config())
+    offset = -5000 * 10**9  # master clock far behind the slave's
+    st = slave_init(sp, (0.6, 2.5))
+    for seq in range(50):
+        t = seq * DT_NS + 500 * DT_NS  # 0.5 s transit
+        cmd = _cmd(seq, stamp=seq * DT_NS + offset)
+        st, reason = slave_receive(sp, st, cmd, t)
+        assert reason == ""
+        st = slave_apply(st, cmd, t)
+    late = _cmd(60, stamp=60 * DT_NS + offset)
+    t_late = 60 * DT_NS + 500 * DT_NS + sp.max_command_age_ns + DT_NS
+    assert check_command(sp, st, late, t_late) == "too-old"
+    assert check_command(sp, st, late, 60 * DT_NS + 600 * DT_NS) == ""

@@ -251,7 +251,11 @@ def test_slave_counts_every_hostile_command(sp, seed):
         assert all(math.isfinite(v) for v in values)
         assert all(abs(v) <= sp.max_command_torque_nm for v in ac.tau)
         assert all(abs(v) <= sp.max_command_angle_rad for v in ac.q_ref)
-        assert abs(t - ac.stamp_ns) <= sp.max_command_age_ns
+        # transit time within max age of the smallest one seen before (clock-offset free)
+        # (a new master epoch starts a new baseline)
+        same_epoch = before.cmd is not None and before.cmd.epoch == ac.epoch
+        if before.transit_min_ns is not None and same_epoch:
+            assert abs((t - ac.stamp_ns) - before.transit_min_ns) <= sp.max_command_age_ns
         if before.cmd is not None and before.cmd.epoch == ac.epoch:
             assert ac.seq > before.cmd.seq
     assert reasons, "the generator should produce rejections"
