@@ -209,6 +209,12 @@ def _compare_parser() -> ArgumentParser:
     add_delay_arguments(p)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs in parallel processes (results do not depend on it; default 1)",
+    )
     add_config_arguments(p)
     return p
 
@@ -230,21 +236,28 @@ def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[A
         if m not in METHODS:
             raise UserError(f"unknown method '{m}' (choose from {', '.join(METHODS)})")
     m2s, s2m = resolve_profiles(args)
-    rows, results = [], []
-    for robot in robots:
-        for method in methods:
-            config = resolve(
-                args.config,
-                args.set,
-                robot=robot,
-                method=method,
-                reference=args.reference,
-                seed=args.seed,
-            )
-            result = run(config, m2s, s2m)
-            rows.append(summarize(result))
-            results.append(result)
-    return rows, results
+    configs = [
+        resolve(
+            args.config,
+            args.set,
+            robot=robot,
+            method=method,
+            reference=args.reference,
+            seed=args.seed,
+        )
+        for robot in robots
+        for method in methods
+    ]
+    if args.jobs < 1:
+        raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs == 1:
+        results = [run(config, m2s, s2m) for config in configs]
+    else:
+        from concurrent.futures import ProcessPoolExecutor  # noqa: PLC0415
+
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            results = list(pool.map(run, configs, [m2s] * len(configs), [s2m] * len(configs)))
+    return [summarize(result) for result in results], results
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
