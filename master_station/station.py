@@ -9,7 +9,12 @@ Every computation is :mod:`common.core`, in the order of :func:`common.sim.run`.
 
 The station waits (visibly) for the slave's liveliness token ``teleop/P/@live/slave``,
 then runs the reference to its end (reference length including the final hold, or
-``--duration-s``) at the fixed rate and exits 0.
+``--duration-s``) at the fixed rate and exits 0. If the token goes during the run (slave
+killed: ~10 ms; slave's link partitioned: one 1 s lease; relay gone), the master says
+"slave gone", records the event on ``/log`` and **keeps sending**: the slave holds on its
+watchdog meanwhile, and a restarted or reconnected slave picks the commands up at once
+("slave back"). Commands are published by a sender thread
+(:class:`slave_station.runtime.Sender`), so a stuck link never stalls the loop.
 
 Usage::
 
@@ -27,6 +32,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -58,6 +64,7 @@ from slave_station.runtime import (
     NS_PER_S,
     RECORDER_BATCH,
     DeadlineLoop,
+    Sender,
     StationParser,
     add_station_arguments,
     client_config,
@@ -65,6 +72,7 @@ from slave_station.runtime import (
     open_session,
     random_epoch,
     set_realtime,
+    set_realtime_threads,
     timing_line,
 )
 
@@ -122,17 +130,46 @@ def _say(msg: str) -> None:
 
 
 def wait_for_slave(
-    session: zenoh.Session, pair: str, stop: threading.Event, timeout_s: float, where: str
+    session: zenoh.Session,
+    pair: str,
+    stop: threading.Event,
+    timeout_s: float,
+    where: str,
+    on_event: Callable[[int, str, str], None] | None = None,
 ) -> tuple[bool, Any]:
-    """Block until the slave's liveliness token exists; returns (found, subscriber)."""
+    """Block until the slave's liveliness token exists; returns (found, subscriber).
+
+    The subscriber stays declared for the run: when the token goes (slave killed, its
+    link partitioned for a lease, relay gone) the master says "slave gone" and keeps
+    sending, so the slave (holding on its watchdog meanwhile) takes the commands up
+    again as soon as it is back; "slave back" when the token returns.
+
+    Args:
+        session: Open zenoh session.
+        pair: Station pair.
+        stop: Set by the signal handler.
+        timeout_s: Give up after this long [s]; 0 = wait forever.
+        where: Relay endpoint, for the waiting message.
+        on_event: Called as ``on_event(t_ns, level, text)`` on every token change after
+            the first appearance (e.g. to record it); on a zenoh callback thread.
+    """
     present = threading.Event()
+    seen = threading.Event()
 
     def on_live(s: zenoh.Sample) -> None:
+        t = time.monotonic_ns()
         if s.kind == zenoh.SampleKind.PUT:
             present.set()
+            if not seen.is_set():
+                seen.set()
+                return
+            text, level = f"slave back ({s.key_expr})", "info"
         else:
             present.clear()
-            _say(f"slave gone ({s.key_expr})")
+            text, level = f"slave gone ({s.key_expr}), still sending", "warning"
+        _say(text)
+        if on_event is not None:
+            on_event(t, level, text)
 
     sub = session.liveliness().declare_subscriber(
         f"teleop/{pair}/@live/slave", on_live, history=True
@@ -198,7 +235,9 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
     session = None
     loop = DeadlineLoop(period_ns)
     malformed = 0
-    kk = 0
+    kk = 0  # periods run = commands and MasterState messages handed to the recorder
+    n_rx = 0  # feedback received and handed to the recorder
+    tx_dropped = 0  # commands the sender thread could not send (link stuck)
     rc = 0
     try:
         session = open_session(conf, stop, lambda: _say(f"connecting to relay at {args.connect}"))
@@ -216,7 +255,14 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
             encoding=zenoh.Encoding.APPLICATION_CDR,
         )
         token = session.liveliness().declare_token(f"teleop/{pair}/@live/master")
-        found, live_sub = wait_for_slave(session, pair, stop, args.wait_for_slave_s, args.connect)
+
+        def on_event(t_ns: int, level: str, text: str) -> None:
+            with contextlib.suppress(Exception):  # recorder closed at exit
+                rec.log_event(t_ns, level, "master", text)
+
+        found, live_sub = wait_for_slave(
+            session, pair, stop, args.wait_for_slave_s, args.connect, on_event
+        )
         if not found:
             if not stop.is_set():
                 print(f"error: no slave appeared within {args.wait_for_slave_s} s", file=sys.stderr)
@@ -242,8 +288,9 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         q_ref_all = reference.q_rad
         n_ref = len(x_ref_all)
         fk, jac, step = robot.forward_kinematics, robot.jacobian, robot.step
-        put, write = pub.put, rec.write
-        why = set_realtime(args.rt_priority)
+        sender = Sender(pub, rt_priority=args.rt_priority)
+        put, write = sender.put, rec.write
+        why = set_realtime(args.rt_priority) or set_realtime_threads(args.rt_priority)
         if why:
             print(f"{NAME}: {why}", file=sys.stderr, flush=True)
         gc.collect()
@@ -259,6 +306,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
             while items:
                 t_arr, data, fb = items.popleft()
                 write(ch_rx, t_arr, data)
+                n_rx += 1
                 if fb is None:
                     malformed += 1
                     continue
@@ -296,8 +344,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
                 flags=c.flags,
             )
             data = cmd.encode()
-            with contextlib.suppress(zenoh.ZError):
-                put(data)
+            put(data)
             write(ch_tx, t_ns, data)
             xr = x_ref_all[kr]
             qr = q_ref_all[kr]
@@ -332,6 +379,8 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
             t_tick = t_ns - late
         gc.unfreeze()
         sys.setswitchinterval(switch)
+        sender.close()
+        tx_dropped = sender.dropped
         if kk < n:
             rc = 0  # stopped by a signal: still a clean exit
         for entity in (live_sub, token, sub, pub):
@@ -347,8 +396,15 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         with contextlib.suppress(Exception):
             rec.add_metadata("timing", {"json": json.dumps(timing)})
         rec.close()
+        rs = rec.stats()
         print(timing_line(NAME, timing), flush=True)
         print(f"{NAME}: sent {kk} of {n} commands, malformed feedback {malformed}", flush=True)
+        print(
+            f"{NAME}: recorded {kk} commands, {kk} states, {n_rx} feedback received "
+            f"(recorder wrote {rs.messages_written}, dropped {rs.messages_dropped}); "
+            f"commands not sent (link stuck) {tx_dropped}",
+            flush=True,
+        )
     return rc
 
 

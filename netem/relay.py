@@ -17,7 +17,20 @@ Threads (``../shared/reference/netem.md`` Sec. 8):
   everything due in deadline order. Late messages go out at once and their lateness
   (actual minus scheduled release) is counted.
 * Bounded: the delay line holds ``--capacity`` messages (drop-newest, counted), the
-  recorder queue ``--record-queue`` (counted). Publishers use ``congestion_control=DROP``
+  recorder queue ``--record-queue`` (counted).
+* Rate limit (``--max-rate-hz``): per stream (pair and direction) the relay estimates
+  the arrival rate (last 0.1 s window, or the current one if higher) and, above the
+  limit, sheds each arriving message at random with probability ``1 - limit / rate``
+  before the delay draw, so the stream keeps about ``limit`` messages/s. Random, not a
+  token bucket: a token bucket shed the master's 1 kHz commands *every* time for over
+  0.2 s when their phase locked onto a 10 kHz flood's bursts (the slave's watchdog
+  fired); at random each of the master's commands passes with ``limit / rate``
+  independently. Shed messages are counted (``shed``, not part of ``in``) and not
+  recorded, so a flood cannot fill the recorder either. A
+  stream that sheds is reported once a second on stderr and as an MCAP event. The relay
+  does not decode payloads or know the publisher, so it sheds a flood and the legitimate
+  station on the same key alike; access control (``--security``) keeps unauthorized
+  publishers off the command key in the first place. Publishers use ``congestion_control=DROP``
   by default, so a slow or stuck consumer cannot stall the release thread (a put gives up
   after zenoh's ``wait_before_drop``, 1 ms); the TX queues are enlarged to 16 batches,
   which removes the express-mode drops of zenoh.md Sec. 5.2 in practice.
@@ -37,6 +50,7 @@ Usage::
     teleop-netem [--listen tcp/127.0.0.1:7447] [--delay SPEC|FILE.toml]
                  [--delay-m2s SPEC] [--delay-s2m SPEC] [--seed N] [--pair P ...]
                  [--record PATH.mcap] [--security DIR (with --listen tls/HOST:PORT)]
+                 [--max-rate-hz 3000] [--capacity 8192]
     teleop-netem set --connect tcp/127.0.0.1:7447 [--pair P] [--direction both] --delay SPEC
 """
 
@@ -50,6 +64,7 @@ import json
 import logging
 import math
 import os
+import random
 import re
 import signal
 import sys
@@ -87,6 +102,17 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 NODE_NAME = "netem"
 _PR_SET_TIMERSLACK = 29
 _DIRECTION_CODE = {"m2s": DIRECTION_M2S, "s2m": DIRECTION_S2M}
+# Messages the recorder thread writes per GIL hold (~5 us each). [-]
+RECORDER_BATCH = 8
+# Rate limit per stream: 3x the stations' 1 kHz [messages/s]; arrival-rate window [ns];
+# shortest span a rate is estimated over [ns]: a catch-up burst of 150 at once is no flood.
+DEFAULT_MAX_RATE_HZ = 3000.0
+_RATE_WINDOW_NS = 100_000_000
+_RATE_MIN_SPAN_NS = 50_000_000
+# Link lease of the relay and the stations [ms] (zenoh's default, for comparison).
+LEASE_MS = 1000
+_ZENOH_DEFAULT_LEASE_MS = 10_000
+_ZENOH_DEFAULT_WAIT_BEFORE_CLOSE_US = 5_000_000
 # Per-direction cap on stored lateness / delay samples for percentiles (~1.4 h at 1 kHz).
 _MAX_SAMPLES = 5_000_000
 
@@ -148,6 +174,7 @@ class DirectionStats:
     n_out: int = 0
     lost: int = 0
     dropped: int = 0
+    shed: int = 0
     duplicated: int = 0
     publish_errors: int = 0
     lateness_ns: array.array = field(default_factory=lambda: array.array("q"))
@@ -187,6 +214,7 @@ class DirectionStats:
             "out": self.n_out,
             "lost": self.lost,
             "dropped": self.dropped,
+            "shed": self.shed,
             "duplicated": self.duplicated,
             "publish_errors": self.publish_errors,
             "lateness_p50_s": pct(0.50),
@@ -211,6 +239,14 @@ class Stream:
     # recorder channel ids (sent, delivered, relay record), None without recording
     channels: tuple[int, int, int] | None = None
     publishers: dict[int, zenoh.Publisher] = field(default_factory=dict)
+    # arrival-rate estimate of the rate limit: window start [ns], arrivals in it, the
+    # previous window's rate [messages/ns]; the RNG of the shedding decisions
+    window_ns: int = 0
+    window_count: int = 0
+    prev_rate_per_ns: float = 0.0
+    shed_rng: random.Random = field(default_factory=random.Random)
+    shed: int = 0
+    shed_reported: int = 0
 
 
 # --------------------------------------------------------------------------- relay
@@ -228,6 +264,7 @@ class Relay:
         recorder: A ``common.recorder.ThreadedRecorder`` or None.
         congestion: Zenoh congestion control of the republishers.
         rt_priority: SCHED_FIFO priority of the release thread; 0 = normal scheduling.
+        max_rate_hz: Per-stream intake rate limit [messages/s]; 0 = unlimited.
         clock_ns: Monotonic clock [ns] (injectable for tests).
     """
 
@@ -242,6 +279,7 @@ class Relay:
         recorder: Any = None,
         congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
         rt_priority: int = 0,
+        max_rate_hz: float = 0.0,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.session = session
@@ -250,6 +288,7 @@ class Relay:
         self.recorder = recorder
         self.congestion = congestion
         self.rt_priority = rt_priority
+        self.max_rate_hz = float(max_rate_hz)
         self._clock_ns = clock_ns
         self._defaults = dict(profiles)
         self._pair_overrides: dict[tuple[str, str], ChannelProfile] = {}
@@ -315,6 +354,7 @@ class Relay:
         cond = self._cond
         clock_ns = self._clock_ns
         streams = self._streams
+        limit_per_ns = self.max_rate_hz * 1e-9
 
         def on_sample(sample: zenoh.Sample) -> None:
             t_in = clock_ns()
@@ -327,6 +367,9 @@ class Relay:
             payload = sample.payload
             item_meta = (sample.encoding, sample.attachment, sample.timestamp, sample.priority)
             with cond:
+                if limit_per_ns > 0.0 and _shed(stream, t_in, limit_per_ns):
+                    stats.shed += 1
+                    return
                 res = draw_detailed(stream.profile, stream.state, t_in, stream.rngs)
                 stream.state = res.state
                 seq = stream.next_seq
@@ -368,6 +411,8 @@ class Relay:
                 delivered_key=k.m2s_delivered if direction == "m2s" else k.s2m_delivered,
                 rngs=rngs,
                 profile=self._pair_overrides.get((pair, direction), self._defaults[direction]),
+                window_ns=self._clock_ns(),
+                shed_rng=random.Random(f"{self.seed}/{pair}/{direction}/shed"),
             )
         if self.recorder is not None:
             stream.channels = self._register_pair(pair)[direction]
@@ -599,6 +644,21 @@ class Relay:
             with contextlib.suppress(zenoh.ZError):
                 self._ack_pub.put(json.dumps(_no_nan(reply)))
 
+    def report_shedding(self) -> None:
+        """Say which streams shed messages since the last call (stderr and MCAP event)."""
+        with self._cond:
+            news = [(s, s.shed - s.shed_reported) for s in self._streams.values()]
+            for stream, _ in news:
+                stream.shed_reported = stream.shed
+        for stream, n in news:
+            if n > 0:
+                text = (
+                    f"shed {n} messages on {stream.pair}/{stream.direction} beyond "
+                    f"{self.max_rate_hz:g} Hz; {stream.shed} in all"
+                )
+                log.warning("%s", text)
+                self._event("warning", text)
+
     # -- summary ------------------------------------------------------------------------
 
     def summary_lines(self) -> list[str]:
@@ -610,7 +670,7 @@ class Relay:
             s = self.stats[d].summary()
             lines.append(
                 f"teleop-netem {d}: in={s['in']} out={s['out']} lost={s['lost']} "
-                f"dropped={s['dropped']} duplicated={s['duplicated']} "
+                f"dropped={s['dropped']} shed={s['shed']} duplicated={s['duplicated']} "
                 f"errors={s['publish_errors']} | lateness p50={_us(s['lateness_p50_s'])} "
                 f"p99={_us(s['lateness_p99_s'])} max={_us(s['lateness_max_s'])} | "
                 f"delay mean={_ms(s['delay_mean_s'])} std={_ms(s['delay_std_s'])} "
@@ -618,6 +678,31 @@ class Relay:
             )
         lines.append(f"teleop-netem: {pending} messages still held at exit")
         return lines
+
+
+def _shed(stream: Stream, t_in: int, limit_per_ns: float) -> bool:
+    """Whether to shed a message of ``stream`` arriving at ``t_in`` [ns] (caller locks).
+
+    Args:
+        stream: The stream (its rate window and RNG are updated).
+        t_in: Arrival time [ns].
+        limit_per_ns: Rate limit [messages/ns].
+    """
+    elapsed = t_in - stream.window_ns
+    if elapsed >= _RATE_WINDOW_NS:
+        # a window with no arrivals after it means the previous rate is stale
+        stream.prev_rate_per_ns = (
+            stream.window_count / elapsed if elapsed < 2 * _RATE_WINDOW_NS else 0.0
+        )
+        stream.window_ns = t_in
+        stream.window_count = 0
+        elapsed = 0
+    stream.window_count += 1
+    rate = max(stream.prev_rate_per_ns, stream.window_count / max(elapsed, _RATE_MIN_SPAN_NS))
+    if rate <= limit_per_ns or stream.shed_rng.random() < limit_per_ns / rate:
+        return False
+    stream.shed += 1
+    return True
 
 
 def _us(x: float) -> str:
@@ -669,6 +754,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _nonneg_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     value = _nonneg_int(text)
     if value == 0:
@@ -699,6 +794,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         default=DEFAULT_CAPACITY,
         help="messages held at most (drop-newest beyond; default %(default)s)",
+    )
+    p.add_argument(
+        "--max-rate-hz",
+        type=_nonneg_float,
+        default=DEFAULT_MAX_RATE_HZ,
+        help="per-stream intake rate limit [messages/s] (pair and direction); above it "
+        "arrivals are shed at random to keep about this rate, and counted; 0 = unlimited "
+        "(default %(default)s)",
     )
     p.add_argument(
         "--record-queue",
@@ -780,6 +883,18 @@ def zenoh_config(
         conf.insert_json5("listen/endpoints", "[]")
     if connect is not None:
         conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    # A 1 s lease (zenoh's default is 10 s; a config file's own value is kept): every node
+    # announces it, so both ends of a partitioned link expire it within ~1 s, and a client
+    # cut off from the relay starts reconnecting while the link is still down instead of
+    # waiting for TCP retransmissions after it heals (zenoh.md Sec. 1.7).
+    if json.loads(conf.get_json("transport/link/tx/lease")) == _ZENOH_DEFAULT_LEASE_MS:
+        conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    # A BLOCK put stuck on a dead link keeps the transport open (and the lease from
+    # expiring) until wait_before_close: 5 s by default, measured in the partition test.
+    # Close such a link after one lease instead.
+    block = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    if json.loads(conf.get_json(block)) == _ZENOH_DEFAULT_WAIT_BEFORE_CLOSE_US:
+        conf.insert_json5(block, str(LEASE_MS * 1000))
     # Express puts need a TX batch each; 16 instead of 2 avoids drops under short stalls.
     for prio in ("real_time", "interactive_high", "interactive_low", "data_high", "data"):
         conf.insert_json5(f"transport/link/tx/queue/size/{prio}", "16")
@@ -814,7 +929,11 @@ def _run(args: argparse.Namespace) -> int:
                 "s2m": json.dumps(describe(profiles["s2m"])),
             }
         }
-        recorder = ThreadedRecorder(args.record, metadata=metadata, max_queue=args.record_queue)
+        # batch 8 (as the stations): the writer holds the GIL for ~40 us at a time, not the
+        # ~0.3 ms of the default 64, which the release thread waits out (lateness p99).
+        recorder = ThreadedRecorder(
+            args.record, metadata=metadata, max_queue=args.record_queue, batch=RECORDER_BATCH
+        )
     stop = threading.Event()
     restore = _install_signals(stop)
     relay = None
@@ -861,8 +980,11 @@ def _serve(
             recorder=recorder,
             congestion=congestion,
             rt_priority=args.rt_priority,
+            max_rate_hz=args.max_rate_hz,
         )
         relay.start()
+        if args.rt_priority > 1:
+            _realtime_threads(args.rt_priority - 1)
         if recorder is not None:
             recorder.flush()
         log.info(
@@ -874,13 +996,34 @@ def _serve(
             format_spec(profiles["s2m"]),
         )
         relay._event("info", f"relay started on {listen}")
-        while not stop.wait(0.5):
-            pass
+        while not stop.wait(1.0):
+            relay.report_shedding()
+        relay.report_shedding()
     finally:
         if relay is not None:
             relay.stop()
         session.close()
     return relay
+
+
+def _realtime_threads(priority: int) -> None:
+    """SCHED_FIFO ``priority`` for the relay's other Python threads (callbacks, recorder).
+
+    The real-time release thread waits for the GIL whenever an intake callback or the
+    recorder holds it; at normal priority a busy host can preempt such a holder for a
+    whole scheduler slice (priority inversion), which showed as 15 ms release lateness
+    p99 under the flood test. One below the release thread and the stations' loops
+    (``--rt-priority``), so a flood's intake cannot keep a station's loop off a CPU.
+    """
+    me = threading.get_ident()
+    for t in threading.enumerate():
+        if t.ident == me or t.native_id is None or t.name == "netem-release":
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError, ValueError) as exc:
+            log.warning("cannot use SCHED_FIFO %d for thread %s: %s", priority, t.name, exc)
+            return
 
 
 def _close_recorder(recorder: Any, relay: Relay | None, path: str | None) -> int:

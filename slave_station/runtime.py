@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import array
+import collections
 import json
 import os
 import queue
@@ -215,6 +216,28 @@ def set_realtime(priority: int) -> str:
     return ""
 
 
+def set_realtime_threads(priority: int) -> str:
+    """SCHED_FIFO ``priority`` for every other Python thread of the process; '' or why not.
+
+    The loop thread waits for the GIL whenever a zenoh callback thread, the recorder or
+    the sender holds it. If that holder runs at normal priority, any busy process on the
+    host can preempt it while it holds the GIL, and the real-time loop waits a whole
+    scheduler slice (priority inversion: 96 % of periods within +-0.5 ms under the flood
+    test instead of >= 99 %). Call after the subscribers (and their threads) exist.
+    """
+    if priority <= 0:
+        return ""
+    me = threading.get_ident()
+    for t in threading.enumerate():
+        if t.ident == me or t.native_id is None:
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError, ValueError) as exc:
+            return f"cannot use SCHED_FIFO {priority} for thread {t.name}: {exc}"
+    return ""
+
+
 def random_epoch() -> int:
     """A random non-zero 63-bit run id (tells a restarted station apart)."""
     return secrets.randbits(63) or 1
@@ -244,6 +267,69 @@ class Reporter:
             if msg is None:
                 return
             print(f"{self._prefix}: {msg}", file=sys.stderr, flush=True)
+
+
+class Sender:
+    """Publishes from its own thread, so a blocking ``put`` never stalls the 1 kHz loop.
+
+    The stations publish with ``CongestionControl.BLOCK`` (no loss under CPU load). When
+    a link dies without FIN/RST (partition), zenoh's TX queue fills before the lease
+    expires and a BLOCK ``put`` then waits up to ``wait_before_close`` (5 s): in the loop
+    that froze the slave for 5.0 s in the partition test. Here only this thread waits; the
+    loop appends to a bounded queue (drop-oldest beyond ``capacity``, counted) and goes on.
+
+    Args:
+        pub: The station's publisher.
+        capacity: Messages queued at most (1 s at 1 kHz). [-]
+        rt_priority: SCHED_FIFO priority of the thread, as the loop's; 0 = normal.
+    """
+
+    def __init__(self, pub: zenoh.Publisher, capacity: int = 1000, rt_priority: int = 0) -> None:
+        self._pub = pub
+        self._queue: collections.deque[bytes] = collections.deque()
+        self._capacity = capacity
+        self._wake = threading.Event()
+        self._stop = False
+        self._rt_priority = rt_priority
+        self.dropped = 0  # queue overflow (the sender was stuck) [messages]
+        self.errors = 0  # put raised (session closing) [messages]
+        self.max_backlog = 0
+        self._thread = threading.Thread(target=self._run, name="sender", daemon=True)
+        self._thread.start()
+
+    def put(self, data: bytes) -> None:
+        """Enqueue one payload (never blocks)."""
+        q = self._queue
+        if len(q) >= self._capacity:
+            q.popleft()
+            self.dropped += 1
+        q.append(data)
+        self._wake.set()
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Send the backlog (up to ``timeout_s``) and stop the thread."""
+        self._stop = True
+        self._wake.set()
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        set_timer_slack_ns(1)
+        set_realtime(self._rt_priority)
+        q, put, wake = self._queue, self._pub.put, self._wake
+        while True:
+            wake.wait()
+            wake.clear()
+            n = len(q)
+            if n > self.max_backlog:
+                self.max_backlog = n
+            while q:
+                data = q.popleft()
+                try:
+                    put(data)
+                except zenoh.ZError:
+                    self.errors += 1
+            if self._stop:
+                return
 
 
 class DeadlineLoop:

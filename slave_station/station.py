@@ -13,8 +13,16 @@ One period (1 kHz by default, absolute deadlines):
    reported once); valid ones go into the :class:`common.core.PlayoutBuffer`;
 2. the due command (if any) is applied (``slave_apply``); ``slave_step`` (watchdog hold
    built in) gives the torque and the echo fields;
-3. publish ``Feedback`` on ``teleop/P/s2m/sent`` (express), record it, the received bytes
-   and ``SlaveState``; integrate the simulated plant over the period.
+3. publish ``Feedback`` on ``teleop/P/s2m/sent`` (express, through the sender thread
+   :class:`slave_station.runtime.Sender`, so a stuck link never stalls the loop), record
+   it, the received bytes and ``SlaveState``; integrate the simulated plant over the period.
+
+Faults: when the master's liveliness token goes (master killed, relay gone, partition) the
+slave says "master gone" and records it on ``/log``; it holds through the watchdog, which
+fires ``watchdog_s`` after the last command was applied (no command comes from a vanished
+master). After a relay restart or a healed partition the zenoh client reconnects by itself
+(retry every <= 0.5 s, 1 s lease) and the next valid command ends the hold. At exit it
+prints how many messages it handed to the recorder, to check the log against.
 
 Usage::
 
@@ -52,6 +60,7 @@ from slave_station.runtime import (
     RECORDER_BATCH,
     DeadlineLoop,
     Reporter,
+    Sender,
     StationParser,
     add_station_arguments,
     client_config,
@@ -59,6 +68,7 @@ from slave_station.runtime import (
     open_session,
     random_epoch,
     set_realtime,
+    set_realtime_threads,
     timing_line,
 )
 
@@ -174,6 +184,9 @@ def run(args: Any, config: Config) -> int:
     loop = DeadlineLoop(period_ns)
     reasons: dict[str, int] = {}
     malformed = 0
+    n_rx = 0  # commands received and handed to the recorder
+    tx_dropped = 0  # feedback the sender thread could not send (link stuck)
+    kk = 0  # periods run = feedback and SlaveState messages handed to the recorder
     state = None
     try:
         session = open_session(
@@ -207,14 +220,20 @@ def run(args: Any, config: Config) -> int:
         ):
             return 0
         token = session.liveliness().declare_token(f"teleop/{pair}/@live/slave")
-        master_seen = threading.Event()
 
         def on_master(s: zenoh.Sample) -> None:
+            # Zenoh callback thread: the hold itself is the watchdog in the loop (no commands
+            # come from a vanished master); here only the event, with its detection time.
+            t = time.monotonic_ns()
             if s.kind == zenoh.SampleKind.PUT:
-                master_seen.set()
-                print(f"{NAME}: master present ({s.key_expr})", file=sys.stderr, flush=True)
+                text = f"master present ({s.key_expr})"
             else:
-                print(f"{NAME}: master gone ({s.key_expr}), holding", file=sys.stderr, flush=True)
+                text = f"master gone ({s.key_expr}), holding"
+            print(f"{NAME}: {text}", file=sys.stderr, flush=True)
+            with contextlib.suppress(Exception):  # recorder closed at exit
+                rec.log_event(
+                    t, "info" if s.kind == zenoh.SampleKind.PUT else "warning", "slave", text
+                )
 
         live_sub = session.liveliness().declare_subscriber(
             f"teleop/{pair}/@live/master", on_master, history=True
@@ -233,10 +252,11 @@ def run(args: Any, config: Config) -> int:
         fk = robot.forward_kinematics
         step = robot.step
         dist_active = dist.active
-        put = pub.put
+        sender = Sender(pub, rt_priority=args.rt_priority)
+        put = sender.put
         write = rec.write
         no_ext = None
-        why = set_realtime(args.rt_priority)
+        why = set_realtime(args.rt_priority) or set_realtime_threads(args.rt_priority)
         if why:
             print(f"{NAME}: {why}", file=sys.stderr, flush=True)
         gc.collect()
@@ -247,12 +267,12 @@ def run(args: Any, config: Config) -> int:
         t0 = t_ns
         late = 0
         t_tick = t_ns  # nominal start of this period [ns]
-        kk = 0
         while not stop.is_set() and kk != n_max:
             # 1. receive
             while items:
                 t_arr, data, cmd = items.popleft()
                 write(ch_rx, t_arr, data)
+                n_rx += 1
                 if cmd is None:
                     malformed += 1
                     if malformed == 1:
@@ -302,8 +322,7 @@ def run(args: Any, config: Config) -> int:
                 flags=so.flags,
             )
             data = fb.encode()
-            with contextlib.suppress(zenoh.ZError):
-                put(data)
+            put(data)
             write(ch_tx, t_ns, data)
             x = fk(q)
             st = SlaveState(
@@ -331,6 +350,8 @@ def run(args: Any, config: Config) -> int:
             t_tick = t_ns - late
         gc.unfreeze()
         sys.setswitchinterval(switch)
+        sender.close()
+        tx_dropped = sender.dropped
         for entity in (live_sub, token, sub, pub):
             with contextlib.suppress(zenoh.ZError):
                 entity.undeclare()
@@ -347,7 +368,14 @@ def run(args: Any, config: Config) -> int:
         with contextlib.suppress(Exception):
             rec.add_metadata("timing", {"json": json.dumps(timing)})
         rec.close()
+        rs = rec.stats()
         print(timing_line(NAME, timing), flush=True)
+        print(
+            f"{NAME}: recorded {kk} feedback, {kk} states, {n_rx} commands received "
+            f"(recorder wrote {rs.messages_written}, dropped {rs.messages_dropped}); "
+            f"feedback not sent (link stuck) {tx_dropped}",
+            flush=True,
+        )
         total = sum(rejections.values())
         detail = ", ".join(f"{r}={n}" for r, n in rejections.items()) or "none"
         print(f"{NAME}: rejected commands {total} ({detail})", flush=True)
