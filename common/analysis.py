@@ -32,7 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from common.channel import ChannelProfile, ChannelRngs, ChannelState, TraceDelay, draw_detailed
+from common.channel import (
+    ChannelProfile,
+    ChannelRngs,
+    ChannelState,
+    ReplayDelay,
+    TraceDelay,
+    draw_detailed,
+)
 from common.metrics import STABLE_MAX_ERROR_RAD, tracking_metrics
 
 NS_PER_S = 1_000_000_000
@@ -42,8 +49,8 @@ DELAY_BIN_NS = 10_000
 DELAY_HIST_MAX_NS = 10 * NS_PER_S
 #: Percentiles reported for realized delays.
 PERCENTILES = (1.0, 5.0, 25.0, 50.0, 75.0, 95.0, 99.0, 99.9)
-#: Default number of slave periods kept in memory for the exact metrics (~100 MB).
-EXACT_LIMIT = 1_000_000
+#: Slave periods kept in memory for the exact metrics (5 min at 1 kHz, ~31 MB of columns).
+EXACT_LIMIT = 300_000
 
 
 # --------------------------------------------------------------------------- tracking
@@ -57,9 +64,7 @@ class TrackingCollector:
     span (as ``teleop-demo`` does; in a simulator log that is every row).
     """
 
-    def __init__(
-        self, dt_s: float, *, exact_limit: int = EXACT_LIMIT, ring: int = 1 << 16
-    ) -> None:
+    def __init__(self, dt_s: float, *, exact_limit: int = EXACT_LIMIT, ring: int = 1 << 16) -> None:
         """Create an empty collector.
 
         Args:
@@ -84,7 +89,9 @@ class TrackingCollector:
         """Whether the collector switched to bounded-memory streaming."""
         return self._stream is not None
 
-    def master(self, seq: int, stamp_ns: int, q: Sequence[float], x: Sequence[float], p: Sequence[float]) -> None:  # noqa: E501
+    def master(
+        self, seq: int, stamp_ns: int, q: Sequence[float], x: Sequence[float], p: Sequence[float]
+    ) -> None:  # noqa: E501
         """One ``MasterState`` row (``q_rad``, ``x_m``, ``p_e_rad``)."""
         if self._stream is not None:
             self._stream.master(seq, stamp_ns, (*q, *x, *p))
@@ -220,8 +227,8 @@ class _StreamedTracking:
     def __init__(self, dt_s: float, ring: int) -> None:
         self.dt_s = dt_s
         self.R = ring
-        self.ring_seq = np.full(ring, -1, dtype=np.int64)
-        self.ring_val = np.full((ring, 6), np.nan)
+        self.ring_seq = [-1] * ring
+        self.ring_val: list[tuple[float, ...]] = [self._NAN6] * ring
         self.n_master = 0
         self.max_seq = -1
         self.master_finite = True
@@ -240,19 +247,24 @@ class _StreamedTracking:
         self.ring_seq[i] = seq
         self.ring_val[i] = vals
         self.n_master += 1
-        self.max_seq = max(self.max_seq, seq)
-        if not all(math.isfinite(v) for v in vals[:2]):
+        if seq > self.max_seq:
+            self.max_seq = seq
+        if self.master_finite and not (math.isfinite(vals[0]) and math.isfinite(vals[1])):
             self.master_finite = False
-        self.t_first = stamp_ns if self.t_first is None else min(self.t_first, stamp_ns)
-        self.t_last = stamp_ns if self.t_last is None else max(self.t_last, stamp_ns)
-        self._drain(final=False)
+        if self.t_first is None:
+            self.t_first = self.t_last = stamp_ns
+        elif stamp_ns < self.t_first:
+            self.t_first = stamp_ns
+        elif stamp_ns > self.t_last:
+            self.t_last = stamp_ns
+        if self.pending:
+            self._drain(final=False)
 
     def slave(self, stamp_ns: int, vals: tuple[float, ...], cmd_seq: int) -> None:
         self.pending.append((stamp_ns, vals, cmd_seq))
-        if len(self.pending) > 64:
-            self._drain(final=False)
+        self._drain(final=False)
 
-    def _row(self, seq: int) -> np.ndarray | None:
+    def _row(self, seq: int) -> tuple[float, ...] | None:
         if seq < 0 or seq > self.max_seq:
             return None
         i = seq % self.R
@@ -278,37 +290,41 @@ class _StreamedTracking:
             self.pending.popleft()
             self._process(i, vals, j)
 
+    _NAN6 = (math.nan,) * 6
+
     def _process(self, i: int, vals: tuple[float, ...], j: int) -> None:
         self.M += 1
-        if not all(math.isfinite(v) for v in vals[:2]):
+        q0, q1, x0, x1, t0, t1 = vals
+        if self.slave_finite and not (math.isfinite(q0) and math.isfinite(q1)):
             self.slave_finite = False
-        q_s = np.asarray(vals[0:2])
         b = self._buf
-        b[4].append(vals[4:6])
+        b[4] += (t0, t1)
         if j >= 0:
             m = self._row(j)
             if m is None:
-                if j <= self.max_seq and j > self.max_seq - self.R:
-                    m = np.full(6, np.nan)  # master row missing from the log: NaN as in exact
+                if self.max_seq - self.R < j <= self.max_seq:
+                    m = self._NAN6  # master row missing from the log: NaN as in exact mode
                 else:
                     self.unaligned += 1
             if m is not None:
-                b[0].append(m[0:2] - q_s)
-                b[2].append(math.hypot(m[2] - vals[2], m[3] - vals[3]))
-                b[3].append(m[4:6] - q_s)
-        mi = self._row(i)
-        if mi is not None or i <= self.max_seq:
-            d = (mi[0:2] if mi is not None else np.full(2, np.nan)) - q_s
-            b[1].append(d)
-            self.last_raw = (i, float(np.max(np.abs(d))))
-        if len(b[4]) >= self.BLOCK:
+                b[0] += (m[0] - q0, m[1] - q1)
+                b[2].append(math.hypot(m[2] - x0, m[3] - x1))
+                b[3] += (m[4] - q0, m[5] - q1)
+        if i <= self.max_seq:
+            mi = self._row(i) or self._NAN6
+            d0, d1 = mi[0] - q0, mi[1] - q1
+            b[1] += (d0, d1)
+            self.last_raw = (i, max(abs(d0), abs(d1)))
+        if len(b[4]) >= 2 * self.BLOCK:
             self._flush()
 
     def _flush(self) -> None:
         b = self._buf
-        for acc, rows in zip((self.aligned, self.raw, self.path, self.pred, self.effort), b, strict=True):  # noqa: E501
+        for acc, rows in zip(
+            (self.aligned, self.raw, self.path, self.pred, self.effort), b, strict=True
+        ):  # noqa: E501
             if rows:
-                acc.add(np.asarray(rows, dtype=np.float64).ravel())
+                acc.add(np.asarray(rows, dtype=np.float64))
         self._buf = [[], [], [], [], []]
 
     def result(self, finished: bool) -> dict[str, Any]:
@@ -487,9 +503,7 @@ class DelayAccumulator:
                 std_s=math.sqrt(var) / NS_PER_S,
                 min_s=self.min_ns / NS_PER_S,
                 max_s=self.max_ns / NS_PER_S,
-                percentiles_s={
-                    f"p{p:g}": self.percentile_ns(p) / NS_PER_S for p in PERCENTILES
-                },
+                percentiles_s={f"p{p:g}": self.percentile_ns(p) / NS_PER_S for p in PERCENTILES},
                 percentile_resolution_s=DELAY_BIN_NS / NS_PER_S,
             )
         return out
@@ -535,30 +549,6 @@ def redraw_delays(
     return out
 
 
-def loop_timing(stamps_ns: np.ndarray, late_ns: np.ndarray, period_ns: int) -> dict[str, Any]:
-    """Loop period jitter and lateness of a station (or simulator) state stream."""
-    stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
-    late_ns = np.asarray(late_ns, dtype=np.int64)
-    out: dict[str, Any] = {"periods": int(stamps_ns.size), "period_ns": period_ns}
-    if stamps_ns.size >= 2:
-        dt = np.diff(stamps_ns)
-        err = dt - period_ns
-        out.update(
-            period_mean_s=float(dt.mean()) / NS_PER_S,
-            period_std_s=float(dt.std()) / NS_PER_S,
-            period_error_p99_s=float(np.percentile(np.abs(err), 99)) / NS_PER_S,
-            period_error_max_s=float(np.max(np.abs(err))) / NS_PER_S,
-            overruns=int(np.sum(dt > 2 * period_ns)),
-        )
-    if late_ns.size:
-        out.update(
-            late_p50_s=float(np.percentile(late_ns, 50)) / NS_PER_S,
-            late_p99_s=float(np.percentile(late_ns, 99)) / NS_PER_S,
-            late_max_s=float(late_ns.max()) / NS_PER_S,
-        )
-    return out
-
-
 # --------------------------------------------------------------------------- traces
 
 #: Marker of a message that was never delivered in a delay trace.
@@ -586,7 +576,9 @@ class DelayTrace:
         return int(np.sum(self.delays_ns < 0))
 
 
-def sim_delay_trace(sent: Iterable[tuple[int, int]], delivered: Iterable[tuple[int, int]], n: int, dt_ns: int) -> DelayTrace:  # noqa: E501
+def sim_delay_trace(
+    sent: Iterable[tuple[int, int]], delivered: Iterable[tuple[int, int]], n: int, dt_ns: int
+) -> DelayTrace:  # noqa: E501
     """Delays of a simulator log: first delivery time minus send time, by seq.
 
     Args:
@@ -650,10 +642,9 @@ def station_delay_trace(
         if i >= len(ticks):
             continue
         k_recv = math.ceil((int(ticks[i]) - master_t0_ns) / dt_ns)
-        if receiver_is_master:
-            k_recv = max(k_recv, k_send)  # master runs after the slave in a period
-        else:
-            k_recv = max(k_recv, k_send + 1)
+        # In a period the slave runs before the master: feedback may be consumed in the
+        # period it was sent, a command at the earliest in the next one.
+        k_recv = max(k_recv, k_send) if receiver_is_master else max(k_recv, k_send + 1)
         out[k_send] = (k_recv - k_send) * dt_ns
     return DelayTrace(out, dt_ns, "stations")
 
@@ -661,29 +652,36 @@ def station_delay_trace(
 def trace_profile(trace: DelayTrace, bound_s: float | None = None) -> ChannelProfile:
     """A profile that replays ``trace`` message by message in ``common.sim.run``.
 
-    Uses ``common.channel.ReplayDelay`` (per message index, honours loss) when it exists.
-    Otherwise a ``TraceDelay`` with one row per period, ``hold``, ``once``: the simulator
-    sends message ``k`` at exactly ``k * dt``, evaluates the trace at
-    ``(k * dt_ns) / 1e9`` and ``bisect`` finds row ``k`` (the row times are computed the
-    same way), so each message gets its own recorded delay. Lost messages get the
-    delay bound (they arrive after the run ends if the bound exceeds the remaining
-    time; otherwise they arrive late: see ``lost_replayed_late``). An extra row one period
-    after the end carries ``bound_s`` so ``delay_upper_bound_s`` (which tunes the
-    controllers) equals the recorded run's.
+    A ``common.channel.ReplayDelay``: message ``n`` gets its recorded delay, lost messages
+    (-1) are lost again, and the delay bound (which tunes the controllers) is the recorded
+    run's.
 
     Args:
         trace: Per-message delays.
         bound_s: Delay bound of the recorded profile [s]; default the largest delay.
     """
-    import common.channel as channel  # noqa: PLC0415
-
     d = trace.delays_ns
     known = d[d >= 0]
     biggest = float(known.max()) / NS_PER_S if known.size else 0.0
     bound = max(bound_s if bound_s is not None else biggest, biggest)
-    replay = getattr(channel, "ReplayDelay", None)
-    if replay is not None:
-        return ChannelProfile(delay=replay(tuple(int(x) for x in d), bound))
+    return ChannelProfile(delay=ReplayDelay(tuple(int(x) for x in d), bound))
+
+
+def trace_table_profile(trace: DelayTrace, bound_s: float | None = None) -> ChannelProfile:
+    """The same replay as a ``TraceDelay`` (rows of a ``t_s,delay_s`` CSV file).
+
+    One row per period, ``hold``, ``once``: the simulator sends message ``k`` at exactly
+    ``k * dt``, evaluates the trace at ``(k * dt_ns) / 1e9`` and ``bisect`` finds row ``k``
+    (the row times are computed the same way), so each message gets its own recorded
+    delay. A CSV cannot say "lost": lost messages get the delay bound (they arrive after
+    the run ends if the bound exceeds the remaining time; otherwise late: see
+    ``lost_replayed_late``). An extra row one period after the end carries ``bound_s`` so
+    ``delay_upper_bound_s`` equals the recorded run's.
+    """
+    d = trace.delays_ns
+    known = d[d >= 0]
+    biggest = float(known.max()) / NS_PER_S if known.size else 0.0
+    bound = max(bound_s if bound_s is not None else biggest, biggest)
     n = len(d)
     times = tuple((k * trace.dt_ns) / NS_PER_S for k in range(n + 1))
     delays = tuple(float(x) / NS_PER_S if x >= 0 else bound for x in d) + (bound,)
@@ -705,17 +703,11 @@ def lost_replayed_late(trace: DelayTrace, bound_s: float) -> int:
 def trace_csv(trace: DelayTrace, bound_s: float | None = None) -> str:
     """The trace as ``t_s,delay_s`` CSV for ``teleop-sim --delay trace:FILE.csv,hold,once``.
 
-    Same rows as :func:`trace_profile`'s ``TraceDelay`` (``repr`` floats round-trip).
+    Same rows as :func:`trace_table_profile` (``repr`` floats round-trip).
     """
-    prof = trace_profile(trace, bound_s)
-    model = prof.delay
-    if not isinstance(model, TraceDelay):  # ReplayDelay available: still write the rows
-        d = trace.delays_ns
-        times = [(k * trace.dt_ns) / NS_PER_S for k in range(len(d))]
-        rows = zip(times, [x / NS_PER_S for x in d], strict=True)
-    else:
-        rows = zip(model.times_s, model.delays_s, strict=True)
-    return "t_s,delay_s\n" + "".join(f"{t!r},{v!r}\n" for t, v in rows)
+    model = trace_table_profile(trace, bound_s).delay
+    rows = zip(model.times_s, model.delays_s, strict=True)
+    return "t_s,delay_s\n" + "".join(f"{float(t)!r},{float(v)!r}\n" for t, v in rows)
 
 
 def compare_outputs(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) -> dict[str, Any]:
@@ -809,3 +801,87 @@ class SlaveRejections:
         """Rejected commands."""
         self._run(None)
         return 0 if self.ss is None else int(self.ss.rejected)
+
+
+class LoopAccumulator:
+    """Loop timing of a state stream (stamps and lateness), bounded memory.
+
+    Period error ``|stamp_k - stamp_{k-1} - period|`` and lateness go to 1 µs histograms
+    (up to 0.1 s; larger values are kept exactly), so percentiles have 1 µs resolution.
+    """
+
+    BIN_NS = 1_000
+    MAX_NS = NS_PER_S // 10
+
+    def __init__(self, period_ns: int) -> None:
+        """Create an empty accumulator for a loop of period ``period_ns`` [ns]."""
+        self.period_ns = period_ns
+        self.n = 0
+        self.last: int | None = None
+        self.sum_dt = 0
+        self.sumsq_dt = 0
+        self.overruns = 0
+        self.err = np.zeros(self.MAX_NS // self.BIN_NS, dtype=np.int64)
+        self.late = np.zeros(self.MAX_NS // self.BIN_NS, dtype=np.int64)
+        self.err_big: list[int] = []
+        self.late_big: list[int] = []
+        self.err_max = 0
+        self.late_max = 0
+
+    def add(self, stamp_ns: int, late_ns: int) -> None:
+        """One loop period."""
+        self.n += 1
+        late_ns = max(late_ns, 0)
+        self.late_max = max(self.late_max, late_ns)
+        if late_ns < self.MAX_NS:
+            self.late[late_ns // self.BIN_NS] += 1
+        else:
+            self.late_big.append(late_ns)
+        if self.last is not None:
+            dt = stamp_ns - self.last
+            self.sum_dt += dt
+            self.sumsq_dt += dt * dt
+            if dt > 2 * self.period_ns:
+                self.overruns += 1
+            e = abs(dt - self.period_ns)
+            self.err_max = max(self.err_max, e)
+            if e < self.MAX_NS:
+                self.err[e // self.BIN_NS] += 1
+            else:
+                self.err_big.append(e)
+        self.last = stamp_ns
+
+    def _pct(self, hist: np.ndarray, big: list[int], p: float) -> float:
+        total = int(hist.sum()) + len(big)
+        if total == 0:
+            return math.nan
+        rank = p / 100.0 * total
+        cum = np.cumsum(hist)
+        b = int(np.searchsorted(cum, rank, side="left"))
+        if b < len(hist):
+            return (b + 1) * self.BIN_NS / NS_PER_S  # upper edge: a bound, not an estimate
+        big = sorted(big)
+        return big[min(int(rank - cum[-1]), len(big) - 1)] / NS_PER_S
+
+    def stats(self) -> dict[str, Any]:
+        """Period mean/std, period-error p50/p99/max, lateness p50/p99/max [s], overruns."""
+        out: dict[str, Any] = {"periods": self.n, "period_ns": self.period_ns}
+        m = self.n - 1
+        if m >= 1:
+            mean = self.sum_dt / m
+            out.update(
+                period_mean_s=mean / NS_PER_S,
+                period_std_s=math.sqrt(max(self.sumsq_dt / m - mean * mean, 0.0)) / NS_PER_S,
+                period_error_p50_s=self._pct(self.err, self.err_big, 50),
+                period_error_p99_s=self._pct(self.err, self.err_big, 99),
+                period_error_max_s=self.err_max / NS_PER_S,
+                overruns=self.overruns,
+            )
+        if self.n:
+            out.update(
+                late_p50_s=self._pct(self.late, self.late_big, 50),
+                late_p99_s=self._pct(self.late, self.late_big, 99),
+                late_max_s=self.late_max / NS_PER_S,
+                resolution_s=self.BIN_NS / NS_PER_S,
+            )
+        return out

@@ -194,7 +194,27 @@ class TraceDelay:
             raise UserError(f"unknown trace end {self.end!r}: expected loop or once")
 
 
-DelayModel = ConstantDelay | GaussianDelay | UniformDelay | Ar1Delay | TraceDelay
+@dataclass(frozen=True, slots=True)
+class ReplayDelay:
+    """Recorded delay of message ``n`` (the n-th message drawn on the channel), per message.
+
+    Replays a run's realized delays exactly (``teleop-replay resim``): unlike
+    :class:`TraceDelay` it is indexed by message, not by time, and ``-1`` means the
+    message was lost. Messages beyond the recording are lost.
+    """
+
+    # delay of message n [ns]; -1 = lost
+    delays_ns: tuple[int, ...]
+    # delay bound reported to the controllers (delay_upper_bound_s) [s]
+    bound_s: float
+
+    def __post_init__(self) -> None:
+        _check_nonnegative("replay bound_s", self.bound_s)
+        if any(d < -1 for d in self.delays_ns):
+            raise UserError("replay delays_ns must be >= 0, or -1 for lost")
+
+
+DelayModel = ConstantDelay | GaussianDelay | UniformDelay | Ar1Delay | TraceDelay | ReplayDelay
 
 
 def trace_delay_s(model: TraceDelay, t_s: float) -> float:
@@ -235,6 +255,9 @@ def delay_moments(model: DelayModel) -> tuple[float, float]:
         return model.mean_s, model.std_s
     if isinstance(model, UniformDelay):
         return 0.5 * (model.low_s + model.high_s), (model.high_s - model.low_s) / math.sqrt(12.0)
+    if isinstance(model, ReplayDelay):
+        values = np.asarray([d for d in model.delays_ns if d >= 0], dtype=float) / _NS_PER_S
+        return (float(values.mean()), float(values.std())) if values.size else (0.0, 0.0)
     values = np.asarray(model.delays_s)
     return float(values.mean()), float(values.std())
 
@@ -317,6 +340,7 @@ class ChannelState:
         ar1_last_ns: Arrival time of that draw [ns].
         ge_bad: Gilbert-Elliott state (True = Bad).
         last_release_ns: Latest release time scheduled so far (FIFO clamp) [ns].
+        drawn: Messages drawn so far (index of the next one, for ReplayDelay).
     """
 
     start_ns: int | None = None
@@ -324,6 +348,7 @@ class ChannelState:
     ar1_last_ns: int | None = None
     ge_bad: bool = False
     last_release_ns: int | None = None
+    drawn: int = 0
 
     def after_profile_change(self) -> ChannelState:
         """State to continue with after a profile swap.
@@ -437,21 +462,29 @@ def draw_detailed(
         The new state, release times, drawn delays and the loss flag.
     """
     model = profile.delay
-    delay_s, ar1_value = _sample_delay_s(model, state, t_in_ns, rngs.delay)
+    replay_lost = False
+    if isinstance(model, ReplayDelay):
+        n = state.drawn
+        d_ns = model.delays_ns[n] if n < len(model.delays_ns) else -1
+        replay_lost = d_ns < 0
+        delay_s, ar1_value = max(d_ns, 0) / _NS_PER_S, None
+        delays = [max(d_ns, round(profile.min_delay_s * _NS_PER_S), 0)]
+    else:
+        delay_s, ar1_value = _sample_delay_s(model, state, t_in_ns, rngs.delay)
+        delays = [_to_ns(delay_s, profile.min_delay_s)]
     start_ns = t_in_ns if state.start_ns is None else state.start_ns
     ar1_last_s, ar1_last_ns = state.ar1_last_s, state.ar1_last_ns
     if ar1_value is not None:
         ar1_last_s, ar1_last_ns = ar1_value, t_in_ns
-    delays = [_to_ns(delay_s, profile.min_delay_s)]
 
     ge_bad = state.ge_bad
-    lost = False
+    lost = replay_lost
     loss = profile.loss
     if isinstance(loss, BernoulliLoss):
-        lost = float(rngs.loss.random()) < loss.probability
+        lost = float(rngs.loss.random()) < loss.probability or lost
     elif isinstance(loss, GilbertElliottLoss):
         u_loss, u_move = rngs.loss.random(2)
-        lost = float(u_loss) < (loss.loss_bad if ge_bad else loss.loss_good)
+        lost = float(u_loss) < (loss.loss_bad if ge_bad else loss.loss_good) or lost
         ge_bad = float(u_move) >= loss.r if ge_bad else float(u_move) < loss.p
 
     # The coin is flipped for every message so loss does not shift the duplication sequence.
@@ -479,7 +512,9 @@ def draw_detailed(
                 last_release_ns = release
             out.append(release)
         releases = tuple(out)
-    new_state = ChannelState(start_ns, ar1_last_s, ar1_last_ns, ge_bad, last_release_ns)
+    new_state = ChannelState(
+        start_ns, ar1_last_s, ar1_last_ns, ge_bad, last_release_ns, state.drawn + 1
+    )
     return DrawResult(new_state, releases, tuple(delays), lost)
 
 
@@ -490,7 +525,7 @@ def _duplicate_delay_s(
     rng: np.random.Generator,
     original_s: float,
 ) -> float:
-    if isinstance(model, ConstantDelay | TraceDelay):
+    if isinstance(model, ConstantDelay | TraceDelay | ReplayDelay):
         return original_s
     return _sample_delay_s(model, state, t_in_ns, rng)[0]
 
@@ -896,6 +931,8 @@ def format_delay_spec(model: DelayModel) -> str:
         return f"uniform:{_fmt(model.low_s)},{_fmt(model.high_s)}"
     if isinstance(model, Ar1Delay):
         return f"ar1:{_fmt(model.mean_s)},{_fmt(model.std_s)},{_fmt(model.tau_s)}"
+    if isinstance(model, ReplayDelay):
+        return f"replay:<{len(model.delays_ns)} recorded messages>"
     return f"trace:{model.path or '<inline>'},{model.interpolation},{model.end}"
 
 
@@ -947,6 +984,8 @@ def describe(profile: ChannelProfile) -> dict[str, Any]:
             "std_s": model.std_s,
             "tau_s": model.tau_s,
         }
+    elif isinstance(model, ReplayDelay):
+        delay = {"model": "replay", "delays_ns": list(model.delays_ns), "bound_s": model.bound_s}
     else:
         delay = {
             "model": "trace",
@@ -1026,6 +1065,10 @@ def _delay_from_dict(d: Any) -> DelayModel:
     if not isinstance(d, Mapping) or "model" not in d:
         raise UserError(f"profile delay must be an object with a 'model', got {d!r}")
     model = d["model"]
+    if model == "replay":
+        return ReplayDelay(
+            tuple(int(x) for x in d["delays_ns"]), _as_float(d["bound_s"], "bound_s")
+        )
     if model == "trace":
         return TraceDelay(
             tuple(float(t) for t in d["times_s"]),

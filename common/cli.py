@@ -49,19 +49,32 @@ def add_delay_arguments(parser: argparse.ArgumentParser) -> None:
         default=PAPER_DELAY,
         metavar="SPEC",
         help="both directions: constant:D, gaussian:MEAN,STD, uniform:LO,HI, ar1:MEAN,STD,TAU, "
-        f"trace:FILE.csv or a profile FILE.toml (default {PAPER_DELAY}, the paper's)",
+        "trace:FILE.csv, a profile FILE.toml, or recorded:RUN.mcap[,MORE.mcap] (the "
+        f"per-message delays of a recorded run; default {PAPER_DELAY}, the paper's)",
     )
     parser.add_argument("--delay-m2s", metavar="SPEC", help="master-to-slave only")
     parser.add_argument("--delay-s2m", metavar="SPEC", help="slave-to-master only")
 
 
+def _profiles(text: str) -> tuple[Any, Any]:
+    """A SPEC, a TOML profile path, or ``recorded:LOG.mcap[,LOG2.mcap...]``."""
+    if text.startswith("recorded:"):
+        from common.replay_cli import recorded_profiles  # noqa: PLC0415
+
+        paths = [p for p in text.removeprefix("recorded:").split(",") if p]
+        if not paths:
+            raise UserError("recorded: needs at least one MCAP log path")
+        return recorded_profiles(paths)
+    return parse_profile_argument(text)
+
+
 def resolve_profiles(args: argparse.Namespace) -> tuple[Any, Any]:
     """Channel profiles from the delay flags (per-direction flags win)."""
-    m2s, s2m = parse_profile_argument(args.delay)
+    m2s, s2m = _profiles(args.delay)
     if args.delay_m2s:
-        m2s = parse_profile_argument(args.delay_m2s)[0]
+        m2s = _profiles(args.delay_m2s)[0]
     if args.delay_s2m:
-        s2m = parse_profile_argument(args.delay_s2m)[1]
+        s2m = _profiles(args.delay_s2m)[1]
     return m2s, s2m
 
 

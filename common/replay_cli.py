@@ -23,6 +23,7 @@ import math
 import os
 import queue
 import re
+import struct
 import sys
 import threading
 import time
@@ -81,12 +82,120 @@ def open_logs(paths: Sequence[str]) -> list[LogFile]:
     return out
 
 
-def merged(logs: Sequence[LogFile], topics: Sequence[str] | None = None) -> Iterator[tuple[LogFile, Record]]:  # noqa: E501
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+
+
+class _FastStatus:
+    """``ReadStatus``-like status of :func:`fast_records`."""
+
+    def __init__(self) -> None:
+        self.finalized = True
+        self.log_time_ordered = True
+        self.complete = False
+        self.truncated = False
+        self.messages = 0
+        self.error: str | None = None
+
+
+def fast_records(
+    path: str, topics: Sequence[str] | None = None
+) -> tuple[Iterator[Record], Any] | None:  # noqa: E501
+    """Log-time-ordered records of a finalized file whose chunks do not overlap in time.
+
+    ``mcap``'s ``SeekingReader`` orders messages through a heap with a Python ``__lt__``
+    (about 50k messages/s here); when chunks are disjoint in time (any single-writer
+    ``Recorder`` file) the chunk order plus a stable sort inside each chunk is the same
+    order (ties in file order, as the heap does) at about 3x the speed. Returns None when
+    that does not apply (cut short, unchunked, overlapping chunks): use ``iter_records``.
+    """
+    import zstandard  # noqa: PLC0415
+
+    from common.logread import _open, _seeking_reader  # noqa: PLC0415
+
+    f = _open(path)
+    try:
+        reader = _seeking_reader(f)
+        summary = reader.get_summary() if reader is not None else None
+    except Exception:
+        summary = None
+    if summary is None or summary.statistics is None or not summary.chunk_indexes:
+        f.close()
+        return None
+    cis = sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    in_chunks = sum(sum(1 for _ in c.message_index_offsets) for c in cis)
+    if any(b.message_start_time < a.message_end_time for a, b in zip(cis, cis[1:], strict=False)):
+        f.close()
+        return None
+    if summary.statistics.chunk_count != len(cis) or in_chunks == 0:
+        f.close()
+        return None
+    want = None if topics is None else set(topics)
+    chan: dict[int, tuple[str, str]] = {}
+    for c in summary.channels.values():
+        if want is None or c.topic in want:
+            sch = summary.schemas.get(c.schema_id)
+            chan[c.id] = (c.topic, sch.name if sch is not None else "")
+    status = _FastStatus()
+    dctx = zstandard.ZstdDecompressor()
+
+    def gen() -> Iterator[Record]:
+        head, mhead = _CHUNK_HEAD, _MESSAGE_HEAD
+        try:
+            for ci in cis:
+                f.seek(ci.chunk_start_offset)
+                buf = f.read(ci.chunk_length)
+                _, _, _, _, usize, _ = head.unpack_from(buf, 0)
+                pos = head.size
+                (clen,) = struct.unpack_from("<I", buf, pos)
+                comp = buf[pos + 4 : pos + 4 + clen].decode()
+                pos += 4 + clen
+                (rlen,) = struct.unpack_from("<Q", buf, pos)
+                data = buf[pos + 8 : pos + 8 + rlen]
+                if comp == "zstd":
+                    data = dctx.decompress(data, max_output_size=usize)
+                elif comp == "lz4":
+                    import lz4.frame  # noqa: PLC0415
+
+                    data = lz4.frame.decompress(data)
+                elif comp:
+                    raise ValueError(f"unknown compression {comp!r}")
+                out = []
+                p, end = 0, len(data)
+                while p < end:
+                    op, length = data[p], int.from_bytes(data[p + 1 : p + 9], "little")
+                    if op == 0x05:
+                        _, _, cid, _, log_t, pub_t = mhead.unpack_from(data, p)
+                        meta = chan.get(cid)
+                        if meta is not None:
+                            body = data[p + mhead.size : p + 9 + length]
+                            out.append(Record(meta[0], log_t, pub_t, body, meta[1]))
+                    p += 9 + length
+                out.sort(key=lambda r: r.log_time_ns)
+                status.messages += len(out)
+                yield from out
+            status.complete = True
+        except Exception as e:  # corrupt chunk: stop as logread does
+            status.truncated = True
+            status.error = f"{type(e).__name__}: {e}"
+        finally:
+            f.close()
+
+    return gen(), status
+
+
+def merged(
+    logs: Sequence[LogFile], topics: Sequence[str] | None = None
+) -> Iterator[tuple[LogFile, Record]]:  # noqa: E501
     """Records of all files merged by log time (each file tolerant of a torn tail)."""
 
     def one(lf: LogFile) -> Iterator[tuple[int, int, LogFile, Record]]:
-        recs = iter_records(lf.path, topics)
-        lf.status = recs.status
+        fast = fast_records(lf.path, topics)
+        if fast is not None:
+            recs, lf.status = fast
+        else:
+            recs = iter_records(lf.path, topics)
+            lf.status = recs.status
         for r in recs:
             yield r.log_time_ns, lf.index, lf, r
 
@@ -100,18 +209,15 @@ def merged(logs: Sequence[LogFile], topics: Sequence[str] | None = None) -> Iter
 
 def _summary_of(path: str) -> Any:
     """``mcap`` summary of a finalized file, else None."""
-    from mcap.reader import SeekingReader  # noqa: PLC0415
-
     from common.logread import _seeking_reader  # noqa: PLC0415
 
     with open(path, "rb") as f:
         reader = _seeking_reader(f)
         return reader.get_summary() if reader is not None else None
-        _ = SeekingReader
 
 
 class Progress:
-    """A progress line on stderr for long reads (``\\r`` on a terminal, else every 10 %)."""
+    """A progress line on stderr for long reads (carriage return on a tty, else every 10 %)."""
 
     def __init__(self, total: int | None, enabled: bool) -> None:
         self.total = total
@@ -123,6 +229,7 @@ class Progress:
         self.n = 0
 
     def tick(self, n: int) -> None:
+        """Messages read so far."""
         self.n = n
         if not self.enabled:
             return
@@ -147,6 +254,7 @@ class Progress:
         sys.stderr.flush()
 
     def done(self) -> None:
+        """End the progress line."""
         if self.enabled and self.tty:
             sys.stderr.write("\n")
 
@@ -209,7 +317,11 @@ def _file_info(lf: LogFile, scan: bool) -> dict[str, Any]:
     topics: dict[str, dict[str, Any]] = {}
     status = None
     if scan or summary is None:
-        recs = iter_records(lf.path)
+        fast = fast_records(lf.path)
+        recs, st = fast if fast is not None else (None, None)
+        if recs is None:
+            recs = iter_records(lf.path)
+            st = recs.status
         last: dict[str, int] = {}
         gaps: dict[str, list[tuple[int, int]]] = {}
         for r in recs:
@@ -234,7 +346,7 @@ def _file_info(lf: LogFile, scan: bool) -> dict[str, Any]:
             last[r.topic] = r.log_time_ns
             t["first_ns"] = min(t["first_ns"], r.log_time_ns)
             t["last_ns"] = max(t["last_ns"], r.log_time_ns)
-        status = recs.status
+        status = st
         for name, t in topics.items():
             span = (t["last_ns"] - t["first_ns"]) / NS_PER_S
             t["rate_hz"] = (t["count"] - 1) / span if span > 0 else None
@@ -262,7 +374,10 @@ def _file_info(lf: LogFile, scan: bool) -> dict[str, Any]:
     firsts = [t["first_ns"] for t in topics.values() if t["first_ns"] is not None]
     lasts = [t["last_ns"] for t in topics.values() if t["last_ns"] is not None]
     if summary is not None and summary.statistics is not None and not firsts:
-        firsts, lasts = [summary.statistics.message_start_time], [summary.statistics.message_end_time]
+        firsts, lasts = (
+            [summary.statistics.message_start_time],
+            [summary.statistics.message_end_time],
+        )
     start = min(firsts) if firsts else None
     end = max(lasts) if lasts else None
     meta = lf.metadata
@@ -310,7 +425,11 @@ def _config_brief(config: Any) -> Any:
     if not isinstance(config, dict):
         return None
     run = config.get("run", {})
-    return {k: run.get(k) for k in ("robot", "method", "reference", "seed", "rate_hz", "duration_s") if k in run}  # noqa: E501
+    return {
+        k: run.get(k)
+        for k in ("robot", "method", "reference", "seed", "rate_hz", "duration_s")
+        if k in run
+    }  # noqa: E501
 
 
 def format_info(data: dict[str, Any]) -> str:
@@ -350,7 +469,7 @@ def format_info(data: dict[str, Any]) -> str:
 class _Plot:
     """Decimated rows for the figures (at most ``cap``; the stride doubles when full)."""
 
-    cap: int = 100_000
+    cap: int = 20_000
     stride: int = 1
     rows: list[tuple] = field(default_factory=list)
     n: int = 0
@@ -398,11 +517,9 @@ def collect(
     sim = any(lf.role == "sim" for lf in logs)
     rejections = an.SlaveRejections(config) if sim and config is not None else None
     delays = {"m2s": an.DelayAccumulator(), "s2m": an.DelayAccumulator()}
-    relay = {
-        d: {"realized": an.DelayAccumulator(), "drawn": an.DelayAccumulator(), "late": an.DelayAccumulator()}  # noqa: E501
-        for d in ("m2s", "s2m")
-    }
-    timing = {"master": ([], []), "slave": ([], [])}
+    relay: dict[str, dict[str, Any]] = {}  # created on the first RelayRecord (8 MB each)
+    period_ns = round(dt_s * NS_PER_S)
+    timing = {"master": an.LoopAccumulator(period_ns), "slave": an.LoopAccumulator(period_ns)}
     plot_m, plot_s = _Plot(), _Plot()
     last_slave: Any = None
     pair = _pair_of(logs)
@@ -435,19 +552,19 @@ def collect(
         role = lf.role
         if isinstance(msg, MasterState):
             collector.master(msg.seq, msg.stamp_ns, msg.q_rad, msg.x_m, msg.p_e_rad)
-            timing["master"][0].append(msg.stamp_ns)
-            timing["master"][1].append(msg.loop_late_ns)
+            timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_m.add((msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m))
         elif isinstance(msg, SlaveState):
             collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_seq)
-            timing["slave"][0].append(msg.stamp_ns)
-            timing["slave"][1].append(msg.loop_late_ns)
+            timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_s.add((msg.stamp_ns, *msg.q_rad, *msg.x_m))
             last_slave = msg
             if rejections is not None:
                 rejections.state(r.log_time_ns, msg.q_rad, msg.dq_rad_s)
         elif isinstance(msg, RelayRecord):
             d = "m2s" if msg.direction == 0 else "s2m"
+            if d not in relay:
+                relay[d] = {k: an.DelayAccumulator() for k in ("realized", "drawn", "late")}
             relay[d]["realized"]._add(msg.stamp_ns - msg.t_in_ns)
             relay[d]["drawn"]._add(msg.drawn_delay_ns)
             relay[d]["late"]._add(max(msg.lateness_ns, 0))
@@ -543,9 +660,7 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
                 prof_objs[d] = profile_from_dict(profiles[d])
         summary[f"delay_{d}"] = format_spec(prof_objs[d]) if d in prof_objs else None
     if acc["sim"]:
-        summary["realtime_factor"] = (
-            summary["sim_duration_s"] / wall if wall else None
-        )
+        summary["realtime_factor"] = summary["sim_duration_s"] / wall if wall else None
         summary["diverged"] = not finished
         n = len(collector.arrays()["q_m"]) if not collector.streaming else None
         for d in ("m2s", "s2m"):
@@ -577,12 +692,7 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
             }
     if relay:
         summary["relay"] = relay
-    period_ns = round((config.run.dt_s if config is not None else 1e-3) * NS_PER_S)
-    summary["loop_timing"] = {
-        role: an.loop_timing(np.asarray(s, dtype=np.int64), np.asarray(late, dtype=np.int64), period_ns)  # noqa: E501
-        for role, (s, late) in acc["timing"].items()
-        if s
-    }
+    summary["loop_timing"] = {role: t.stats() for role, t in acc["timing"].items() if t.n}
     for lf in logs:
         t = _json_field(lf.metadata, "timing", "json")
         if t is not None:
@@ -629,7 +739,10 @@ def write_figures(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> li
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize="small")
+    if len(m) or len(s):
+        ax.legend(loc="best", fontsize="small")
+    else:
+        _note(ax, "no master or slave state in the log")
     fig.suptitle(f"Handle path (log)\n{title}", fontsize="medium")
     paths.append(_save(fig, out / "path.png"))
 
@@ -641,10 +754,18 @@ def write_figures(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> li
             ax.plot(tm, m[:, 5 + i], ":", color=REFERENCE_COLOR, lw=1.2, label="reference")
             ax.plot(tm, m[:, 1 + i], "-", color=MASTER_COLOR, lw=1.5, label="master")
         if len(s):
-            ax.plot((s[:, 0] - t0) / NS_PER_S, s[:, 1 + i], "--", color=SLAVE_COLOR, lw=1.5, label="slave")  # noqa: E501
+            ax.plot(
+                (s[:, 0] - t0) / NS_PER_S,
+                s[:, 1 + i],
+                "--",
+                color=SLAVE_COLOR,
+                lw=1.5,
+                label="slave",
+            )  # noqa: E501
         ax.set_ylabel(f"q{i + 1} [rad]")
         ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="best", fontsize="small")
+    if len(m) or len(s):
+        axes[0].legend(loc="best", fontsize="small")
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(f"Joint angles (log)\n{title}", fontsize="medium")
     paths.append(_save(fig, out / "joints.png"))
@@ -668,7 +789,9 @@ def write_figures(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> li
             c2 = np.concatenate([counts, np.zeros(pad, dtype=counts.dtype)]).reshape(-1, k).sum(1)
             e2 = edges[0] + np.arange(len(c2)) * width * k
             dens = c2 / (c2.sum() * width * k)
-            ax_h.bar(e2, dens, width=width * k, align="edge", color=color, alpha=0.8, label="realized")  # noqa: E501
+            ax_h.bar(
+                e2, dens, width=width * k, align="edge", color=color, alpha=0.8, label="realized"
+            )  # noqa: E501
             mean_c, std_c = conf.get("mean_s"), conf.get("std_s")
             if mean_c is not None and std_c:
                 x = np.linspace(e2[0], e2[-1] + width * k, 200)
@@ -676,17 +799,22 @@ def write_figures(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> li
                 ax_h.plot(x, pdf, "k--", lw=1.0, label="configured N(mean, std)")
             ax_h.legend(loc="best", fontsize="small")
             ax_h.text(
-                0.02, 0.97,
+                0.02,
+                0.97,
                 f"n = {st['count']}, lost = {st['lost']}, reordered = {st['reordered']}\n"
                 f"mean = {st['mean_s']:.4f} s, std = {st['std_s']:.4f} s",
-                transform=ax_h.transAxes, va="top", fontsize="small",
+                transform=ax_h.transAxes,
+                va="top",
+                fontsize="small",
             )
             cdf = np.cumsum(counts) / counts.sum()
             ax_c.plot(edges + width, cdf, color=color, lw=1.5, label="realized")
             if mean_c is not None and std_c:
                 x = np.linspace(edges[0], edges[-1] + width, 200)
                 z = (x - mean_c) / (std_c * math.sqrt(2))
-                ax_c.plot(x, 0.5 * (1 + np.vectorize(math.erf)(z)), "k--", lw=1.0, label="configured")  # noqa: E501
+                ax_c.plot(
+                    x, 0.5 * (1 + np.vectorize(math.erf)(z)), "k--", lw=1.0, label="configured"
+                )  # noqa: E501
             ax_c.legend(loc="best", fontsize="small")
         ax_h.set_title(f"{d}: {conf.get('spec')}", fontsize="small")
         ax_h.set_xlabel("one-way delay [s]")
@@ -709,7 +837,6 @@ def recover(src: str, dst: str) -> dict[str, Any]:
     Keeps every complete chunk and record, skips a corrupt chunk and goes on, stops at
     the truncation (``shared/reference/mcap.md`` section 2).
     """
-    from mcap.exceptions import McapError  # noqa: PLC0415, F401
     from mcap.reader import breakup_chunk  # noqa: PLC0415
     from mcap.records import (  # noqa: PLC0415
         Attachment,
@@ -733,9 +860,15 @@ def recover(src: str, dst: str) -> dict[str, Any]:
     started = False
     schema_map: dict[int, int] = {}
     channel_map: dict[int, int] = {}
-    pending_channels: dict[int, Channel] = {}
-    stats = {"messages": 0, "chunks": 0, "corrupt_chunks": 0, "metadata": 0, "attachments": 0,
-             "orphan_messages": 0, "stopped": None}
+    stats = {
+        "messages": 0,
+        "chunks": 0,
+        "corrupt_chunks": 0,
+        "metadata": 0,
+        "attachments": 0,
+        "orphan_messages": 0,
+        "stopped": None,
+    }
     last_time = None
 
     def start(profile: str = "", library: str = "teleop-replay recover") -> None:
@@ -776,6 +909,7 @@ def recover(src: str, dst: str) -> dict[str, Any]:
             writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
             stats["attachments"] += 1
 
+    good_end = 0
     try:
         try:
             for rec in StreamReader(f, skip_magic=False, emit_chunks=True).records:
@@ -790,6 +924,7 @@ def recover(src: str, dst: str) -> dict[str, Any]:
                         handle(r)
                 else:
                     handle(rec)
+                good_end = f.tell()
         except Exception as e:  # truncation or corruption: keep what we have
             stats["stopped"] = f"{type(e).__name__}: {e}"
         start()
@@ -797,9 +932,10 @@ def recover(src: str, dst: str) -> dict[str, Any]:
     finally:
         out_f.close()
         f.close()
-    del pending_channels
     size_in = os.path.getsize(src)
     stats["input_bytes"] = size_in
+    # Bytes after the last complete record: the torn chunk (its messages are lost whole).
+    stats["unreadable_tail_bytes"] = size_in - good_end if stats["stopped"] else 0
     stats["output_bytes"] = os.path.getsize(dst)
     stats["last_log_time_ns"] = last_time
     return stats
@@ -808,23 +944,24 @@ def recover(src: str, dst: str) -> dict[str, Any]:
 # --------------------------------------------------------------------------- resim
 
 
-def resim(logs: Sequence[LogFile], method: str | None, out: Path, pair: str | None = None) -> dict[str, Any]:  # noqa: E501
-    """Re-run ``common.sim.run`` on the delays the recorded run experienced."""
-    import dataclasses  # noqa: PLC0415
+def extract_traces(logs: Sequence[LogFile], pair: str | None = None) -> dict[str, Any]:
+    """The per-message delays a recorded run experienced, as simulator delay traces.
 
+    A ``teleop-sim`` log: first delivery minus send time by seq. Station logs (master
+    and slave files of one run): :func:`common.analysis.station_delay_trace`.
+
+    Returns:
+        ``config``, ``traces`` and ``bounds`` (per direction), ``master_rows`` (seq ->
+        q, x, p_est, u) and ``periods``.
+    """
     from common import analysis as an  # noqa: PLC0415
     from common.channel import profile_from_dict  # noqa: PLC0415
-    from common.config import METHODS  # noqa: PLC0415
     from common.messages import Command, Feedback, MasterState, SlaveState
     from common.setup import delay_upper_bound_s  # noqa: PLC0415
-    from common.sim import run  # noqa: PLC0415
-    from common.simlog import summarize  # noqa: PLC0415
 
     config = _config_of(logs)
     if config is None:
-        raise UserError("no teleop configuration in the metadata: cannot re-simulate")
-    if method is not None and method not in METHODS:
-        raise UserError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+        raise UserError("no teleop configuration in the metadata: cannot rebuild the run")
     dt_ns = round(config.run.dt_s * NS_PER_S)
     profiles = _profiles_of(logs)
     bounds = {}
@@ -894,6 +1031,43 @@ def resim(logs: Sequence[LogFile], method: str | None, out: Path, pair: str | No
                 receiver_is_master=True,
             ),
         }
+    return {
+        "config": config,
+        "traces": traces,
+        "bounds": bounds,
+        "master_rows": m_rows,
+        "periods": n,
+    }
+
+
+def recorded_profiles(paths: Sequence[str]) -> tuple[Any, Any]:
+    """``(m2s, s2m)`` profiles replaying a recorded run message by message.
+
+    For ``teleop-sim --delay recorded:FILE.mcap[,FILE2.mcap...]`` (see the report of
+    issue 4 for the two lines in ``common/cli.py``).
+    """
+    from common import analysis as an  # noqa: PLC0415
+
+    ex = extract_traces(open_logs(list(paths)))
+    return tuple(an.trace_profile(ex["traces"][d], ex["bounds"].get(d)) for d in ("m2s", "s2m"))
+
+
+def resim(
+    logs: Sequence[LogFile], method: str | None, out: Path, pair: str | None = None
+) -> dict[str, Any]:  # noqa: E501
+    """Re-run ``common.sim.run`` on the delays the recorded run experienced."""
+    import dataclasses  # noqa: PLC0415
+
+    from common import analysis as an  # noqa: PLC0415
+    from common.config import METHODS  # noqa: PLC0415
+    from common.sim import run  # noqa: PLC0415
+    from common.simlog import summarize  # noqa: PLC0415
+
+    if method is not None and method not in METHODS:
+        raise UserError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+    ex = extract_traces(logs, pair)
+    config, traces, bounds = ex["config"], ex["traces"], ex["bounds"]
+    m_rows, n = ex["master_rows"], ex["periods"]
     prof = {d: an.trace_profile(traces[d], bounds.get(d)) for d in ("m2s", "s2m")}
     recorded_method = config.run.method
     cfg = config
@@ -963,6 +1137,7 @@ class Player:
     """
 
     SPIN_S = 0.0015
+    SWITCH_S = 0.0002
 
     def __init__(
         self,
@@ -1065,11 +1240,20 @@ class Player:
 
     def run(self) -> dict[str, Any]:
         """Play to the end (or until :attr:`stop`); returns the timing summary."""
+        # No SCHED_FIFO: the final spin would starve zenoh's (normal priority) TX threads
+        # on a 2-vCPU host (measured p99 27 ms with FIFO 10 against 0.09 ms without).
         slack_ok = _set_timer_slack()
         reader = threading.Thread(target=self._reader, name="replay-reader", daemon=True)
         reader.start()
+        # Start with a full read-ahead queue, so the first chunks' decoding is not on the clock.
+        t_fill = time.monotonic() + 5.0
+        while reader.is_alive() and not self.queue.full() and time.monotonic() < t_fill:
+            time.sleep(0.005)
         clock = self.clock
         spin_ns = round(self.SPIN_S * NS_PER_S)
+        # The reader thread must not hold the GIL for the default 5 ms at a deadline.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.SWITCH_S)
         wall0 = None
         lat = self.lateness
         rate = self.rate
@@ -1095,16 +1279,18 @@ class Player:
                 now = clock()
                 if target - now > spin_ns:
                     time.sleep((target - now - spin_ns) / NS_PER_S)
-                while clock() < target:
-                    pass
+                t_pub = clock()
+                while t_pub < target:
+                    t_pub = clock()
                 try:
                     self.publish(topic, data)
                 except Exception:
                     self.errors += 1
                     continue
-                lat.append(clock() - target)
+                lat.append(t_pub - target)
                 self.published += 1
         finally:
+            sys.setswitchinterval(switch)
             self.stop.set()
             reader.join(timeout=5)
         if self._reader_error is not None and not isinstance(self._reader_error, Exception):
@@ -1172,13 +1358,16 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
     session = _zenoh_session(args)
     pubs: dict[str, Any] = {}
     lock = threading.Lock()
+    congestion = (
+        zenoh.CongestionControl.DROP if args.congestion == "drop" else zenoh.CongestionControl.BLOCK
+    )
 
     def publish(topic: str, data: bytes) -> None:
         pub = pubs.get(topic)
         if pub is None:
             with lock:
                 pub = pubs.get(topic) or session.declare_publisher(
-                    topic, express=True, congestion_control=zenoh.CongestionControl.DROP
+                    topic, express=True, congestion_control=congestion
                 )
                 pubs[topic] = pub
         pub.put(data)
@@ -1201,9 +1390,7 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
         for name in info(logs, scan=False)["merged"]["topics"]:
             if player._wanted(name):
                 t = remap.get(name, name)
-                pubs[t] = session.declare_publisher(
-                    t, express=True, congestion_control=zenoh.CongestionControl.DROP
-                )
+                pubs[t] = session.declare_publisher(t, express=True, congestion_control=congestion)
 
     def control(sample: Any) -> None:
         cmd = bytes(sample.payload.to_bytes()).decode(errors="replace").strip().lower()
@@ -1266,7 +1453,10 @@ def _nonneg(text: str) -> float:
 
 def build_parser() -> ArgumentParser:
     """Parser of ``teleop-replay``."""
-    p = ArgumentParser(prog=PROG, description="Inspect, report, play back, re-simulate and recover teleop MCAP logs.")  # noqa: E501
+    p = ArgumentParser(
+        prog=PROG,
+        description="Inspect, report, play back, re-simulate and recover teleop MCAP logs.",
+    )  # noqa: E501
     sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
     s = sub.add_parser("info", help="overview of one or more logs")
@@ -1278,28 +1468,49 @@ def build_parser() -> ArgumentParser:
     s.add_argument("files", nargs="+", metavar="FILE")
     s.add_argument("--out", required=True, metavar="DIR")
     s.add_argument("--no-plots", action="store_true")
-    s.add_argument("--exact-limit", type=int, default=None, help="slave periods kept in memory for the exact metrics")  # noqa: E501
+    s.add_argument(
+        "--exact-limit",
+        type=int,
+        default=None,
+        help="slave periods kept in memory for the exact metrics",
+    )  # noqa: E501
     s.add_argument("--progress", choices=("auto", "on", "off"), default="auto")
 
     s = sub.add_parser("play", help="republish on Zenoh with the recorded timing")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.add_argument("--rate", type=_positive, default=1.0, help="speed factor (default 1)")
-    s.add_argument("--start-offset", type=_nonneg, default=0.0, metavar="S", help="skip the first S seconds")  # noqa: E501
-    s.add_argument("--duration", type=_positive, default=None, metavar="S", help="play S seconds of log time")  # noqa: E501
-    s.add_argument("--topics", nargs="+", default=[], metavar="PATTERN", help="only these topics (glob)")  # noqa: E501
+    s.add_argument(
+        "--start-offset", type=_nonneg, default=0.0, metavar="S", help="skip the first S seconds"
+    )  # noqa: E501
+    s.add_argument(
+        "--duration", type=_positive, default=None, metavar="S", help="play S seconds of log time"
+    )  # noqa: E501
+    s.add_argument(
+        "--topics", nargs="+", default=[], metavar="PATTERN", help="only these topics (glob)"
+    )  # noqa: E501
     s.add_argument("--exclude-topics", nargs="+", default=[], metavar="PATTERN")
     s.add_argument("--remap", action="append", default=[], metavar="OLD=NEW")
     s.add_argument("--loop", action="store_true")
     s.add_argument("--start-paused", action="store_true")
     s.add_argument("--read-ahead", type=int, default=10_000, help="read-ahead queue size")
-    s.add_argument("--control-key", default="teleop/replay/control", help="Zenoh key: pause|resume|toggle|stop")  # noqa: E501
-    s.add_argument("--no-stdin", dest="stdin_control", action="store_false", help="no keyboard pause (Enter toggles)")  # noqa: E501
+    s.add_argument(
+        "--control-key", default="teleop/replay/control", help="Zenoh key: pause|resume|toggle|stop"
+    )  # noqa: E501
+    s.add_argument(
+        "--no-stdin",
+        dest="stdin_control",
+        action="store_false",
+        help="no keyboard pause (Enter toggles)",
+    )  # noqa: E501
     s.add_argument("--connect", metavar="ENDPOINT")
     s.add_argument("--listen", metavar="ENDPOINT")
     s.add_argument("--mode", choices=("client", "peer"))
     s.add_argument("--zenoh-config", metavar="FILE.json5")
-    s.add_argument("--wait-s", type=_nonneg, default=0.5, help="wait for subscribers before playing")  # noqa: E501
+    s.add_argument(
+        "--wait-s", type=_nonneg, default=0.5, help="wait for subscribers before playing"
+    )  # noqa: E501
     s.add_argument("--stats", metavar="FILE.json", help="write the timing summary here")
+    s.add_argument("--congestion", choices=("block", "drop"), default="block")
 
     s = sub.add_parser("resim", help="re-simulate on the recorded delays")
     s.add_argument("files", nargs="+", metavar="FILE")
@@ -1369,8 +1580,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(
                 f"{PROG}: kept {st['messages']:,} messages in {st['chunks']} complete chunks, "
                 f"{st['metadata']} metadata; lost: {st['corrupt_chunks']} corrupt chunks, "
-                f"{st['orphan_messages']} messages without channel, torn tail "
-                f"({st['stopped'] or 'none'}); {st['input_bytes']:,} -> {st['output_bytes']:,} B"
+                f"{st['orphan_messages']} messages without channel, "
+                f"{st['unreadable_tail_bytes']:,} B torn tail ({st['stopped'] or 'none'}); "
+                f"last kept message at {st['last_log_time_ns']} ns; "
+                f"{st['input_bytes']:,} -> {st['output_bytes']:,} B"
             )
             return 0
         raise UserError(f"unknown command {args.command!r}")

@@ -460,10 +460,14 @@ class Robot:
         """:meth:`step` on plain floats (the simulator's hot path; same integrator).
 
         Args:
-            q1, q2: joint angles [rad].
-            dq1, dq2: joint velocities [rad/s].
-            t1, t2: total joint torque, actuators plus external [N m].
-            fx, fy: handle force [N].
+            q1: joint 1 angle [rad].
+            q2: joint 2 angle [rad].
+            dq1: joint 1 velocity [rad/s].
+            dq2: joint 2 velocity [rad/s].
+            t1: total joint 1 torque, actuators plus external [N m].
+            t2: total joint 2 torque [N m].
+            fx: handle force, x [N].
+            fy: handle force, y [N].
             dt_s: step length [s].
 
         Returns:
@@ -932,7 +936,9 @@ class Pantograph(Robot):
             t5 = np.arctan2(py, px + a5) + np.arccos(
                 (r5 * r5 + a4 * a4 - a3 * a3) / (2.0 * r5 * a4)
             )
-        q = np.column_stack([np.arctan2(np.sin(t1), np.cos(t1)), np.arctan2(np.sin(t5), np.cos(t5))])
+        q = np.column_stack(
+            [np.arctan2(np.sin(t1), np.cos(t1)), np.arctan2(np.sin(t5), np.cos(t5))]
+        )
         return self._check_batch_ik(x, q, "pantograph")
 
     def handle_floats(

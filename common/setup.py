@@ -16,6 +16,7 @@ from common.channel import (
     ChannelProfile,
     ConstantDelay,
     GaussianDelay,
+    ReplayDelay,
     TraceDelay,
     UniformDelay,
 )
@@ -42,6 +43,8 @@ def delay_upper_bound_s(profile: ChannelProfile) -> float:
         bound = d.high_s
     elif isinstance(d, TraceDelay):
         bound = max(d.delays_s)
+    elif isinstance(d, ReplayDelay):
+        bound = d.bound_s
     else:  # pragma: no cover - exhaustive over DelayModel
         raise TypeError(f"unknown delay model {d!r}")
     return max(bound, profile.min_delay_s)

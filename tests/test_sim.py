@@ -252,3 +252,39 @@ def test_trace_delay_profile_runs(tmp_path):
     trace.write_text("t_s,delay_s\n" + "".join(f"{a},{0.3 + 0.05 * np.sin(a)}\n" for a in t))
     s = _summary("smo", ["reference.draw_s=3", "reference.hold_s=1"], delay=f"trace:{trace}")
     assert s["stable"]
+
+
+def test_recorded_delays_replay_the_run_exactly(tmp_path):
+    """--delay recorded:LOG replays the per-message delays a run experienced, so the same
+    configuration reproduces it bit for bit (on a lossy, reordering profile)."""
+    log = tmp_path / "run.mcap"
+    args = [
+        "--duration-s",
+        "3",
+        "--quiet",
+        "--set",
+        "reference.draw_s=2",
+        "--set",
+        "reference.hold_s=1",
+    ]
+    lossy = "gaussian:0.3,0.03;loss=bernoulli:0.05"
+    assert (
+        sim_main(
+            [*args, "--delay", lossy, "--mcap", str(log), "--summary", str(tmp_path / "a.json")]
+        )
+        == 0
+    )
+    assert (
+        sim_main([*args, "--delay", f"recorded:{log}", "--summary", str(tmp_path / "b.json")]) == 0
+    )
+    a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
+    for key in (
+        "delay_aligned_rms_rad",
+        "raw_rms_rad",
+        "final_error_rad",
+        "prediction_rms_rad",
+        "effort_rms_nm",
+    ):
+        assert a[key] == b[key]
+    # messages still in flight when the log ends have no recorded delay: replayed as lost
+    assert b["m2s_delay"]["lost"] >= a["m2s_delay"]["lost"] > 0
