@@ -299,8 +299,48 @@ def run(args: argparse.Namespace) -> int:
     summary["delay"] = args.delay
     summary = json_safe(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(json.dumps(summary, indent=2))
+    figures = write_plots(out)
+    print(format_demo_summary(summary, out, figures))
     return 0
+
+
+def write_plots(out: Path) -> list[Path]:
+    """The paper's figures from the three logs (``teleop-replay report``'s figures)."""
+    from common.replay_cli import build_summary as report_summary  # noqa: PLC0415
+    from common.replay_cli import collect, open_logs, write_figures  # noqa: PLC0415
+
+    logs = open_logs([str(out / f"{name}.mcap") for name in ("master", "slave", "relay")])
+    acc = collect(logs, progress=False)
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    return write_figures(acc, report_summary(logs, acc), plots)
+
+
+def format_demo_summary(summary: dict[str, Any], out: Path, figures: list[Path]) -> str:
+    """Human-readable lines: tracking (the teleop-sim keys), relay, loops, files."""
+    from common.cli import format_summary  # noqa: PLC0415
+
+    loops = summary.get("loop_within_tolerance_fraction") or {}
+
+    def pct(v: Any) -> str:
+        return f"{100 * v:.2f} %" if isinstance(v, float) else str(v)
+
+    def us(v: Any) -> str:
+        return f"{1e6 * v:.0f} us" if isinstance(v, float) else str(v)
+
+    lines = [
+        f"{NAME}: {summary.get('method')} under {summary.get('delay')}, logs in {out}",
+        format_summary(summary),
+        f"{'relay_lateness_p50/p99':24s} {us(summary.get('relay_lateness_p50_s'))} / "
+        f"{us(summary.get('relay_lateness_p99_s'))}",
+        f"{'loops within +-0.5 ms':24s} master {pct(loops.get('master'))}, "
+        f"slave {pct(loops.get('slave'))}",
+        f"{'lost_messages':24s} {summary.get('lost_messages')}",
+        f"{'summary':24s} {out / 'summary.json'}",
+    ]
+    if figures:
+        lines.append(f"{'plots':24s} {', '.join(str(p) for p in figures)}")
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

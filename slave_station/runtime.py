@@ -44,7 +44,11 @@ NS_PER_S = 1_000_000_000
 # A period whose length differs from nominal by more than this is "outside tolerance". [ns]
 TOLERANCE_NS = 500_000
 # Late by more than this: give up catching up and restart the schedule from now. [ns]
-RESCHEDULE_NS = 50_000_000
+# Shorter stalls are caught up (periods run back to back) so that every station keeps
+# one period per nominal tick: the delay regulators schedule by seq * period, and a
+# skipped stretch of time would time-warp the peer's stream (the SMO's open-loop
+# prediction then drifts, see README "Limits").
+RESCHEDULE_NS = 2_000_000_000
 # GIL switch interval while a loop runs: a waking loop waits at most this long for the GIL
 # held by the recorder or a zenoh callback thread (CPython's default is 5 ms). [s]
 GIL_SWITCH_S = 0.0001
