@@ -25,7 +25,6 @@ Usage::
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import gc
 import json
@@ -47,7 +46,6 @@ from common.messages import (
     Command,
     Feedback,
     MasterState,
-    MessageError,
     keys,
     validate_pair,
 )
@@ -64,6 +62,7 @@ from slave_station.runtime import (
     NS_PER_S,
     RECORDER_BATCH,
     DeadlineLoop,
+    Inbox,
     Sender,
     StationParser,
     add_station_arguments,
@@ -74,10 +73,8 @@ from slave_station.runtime import (
     set_realtime,
     set_realtime_threads,
     timing_line,
+    wait_for_relay,
 )
-
-# Shared with the slave; belongs in slave_station.runtime (owned elsewhere at the moment).
-from slave_station.station import wait_for_relay
 
 NAME = "teleop-master"
 
@@ -106,23 +103,6 @@ def build_parser() -> StationParser:
         help="give up if no slave appears within this time [s]; 0 = wait forever",
     )
     return p
-
-
-class FeedbackInbox:
-    """Subscriber callback target: decode and enqueue, never block."""
-
-    def __init__(self) -> None:
-        self.items: collections.deque[tuple[int, bytes, Feedback | None]] = collections.deque()
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: local receive time, bytes, decoded feedback (None if malformed)."""
-        t = time.monotonic_ns()
-        data = sample.payload.to_bytes()
-        try:
-            fb: Feedback | None = Feedback.decode(data)
-        except MessageError:
-            fb = None
-        self.items.append((t, data, fb))
 
 
 def _say(msg: str) -> None:
@@ -243,7 +223,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         session = open_session(conf, stop, lambda: _say(f"connecting to relay at {args.connect}"))
         if session is None:
             return 0
-        inbox = FeedbackInbox()
+        inbox = Inbox(Feedback)
         sub = session.declare_subscriber(k.s2m_delivered, inbox.on_sample)
         pub = session.declare_publisher(
             k.m2s_sent,

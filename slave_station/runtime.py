@@ -32,6 +32,7 @@ import numpy as np
 import zenoh
 
 from common.errors import UserError
+from common.messages import MessageError
 from netem.relay import DEFAULT_LISTEN, set_timer_slack_ns, validate_endpoint, zenoh_config
 from netem.security import (
     INSECURE_WARNING,
@@ -425,3 +426,55 @@ def timing_line(name: str, s: dict[str, Any]) -> str:
         f"max {s['max_abs_error_s'] * 1e6:.0f} us, within +-0.5 ms "
         f"{100 * s['within_tolerance_fraction']:.2f} %, reschedules {s['reschedules']}"
     )
+
+
+class Inbox:
+    """Subscriber callback target: decode and enqueue, never block (a deque append).
+
+    Items are ``(local receive time [ns], bytes, decoded message or None if malformed)``.
+    """
+
+    def __init__(self, message_type: Any) -> None:
+        self.decode = message_type.decode
+        self.items: collections.deque[tuple[int, bytes, Any]] = collections.deque()
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: local receive time, bytes, decoded message."""
+        t = time.monotonic_ns()
+        data = sample.payload.to_bytes()
+        try:
+            msg = self.decode(data)
+        except MessageError:
+            msg = None
+        self.items.append((t, data, msg))
+
+
+def wait_for_relay(
+    pub: zenoh.Publisher, stop: threading.Event, on_wait: Callable[[], None], timeout_s: float = 0.0
+) -> bool:
+    """Block until ``pub`` has a matching subscriber: the relay's ``teleop/*/DIR/sent``.
+
+    The relay's router accepts clients before its subscribers are declared; whatever a
+    station publishes in that window (up to ~0.3 s on a loaded host) has no route and is
+    silently discarded, and the stations already see each other's liveliness tokens.
+
+    Args:
+        pub: The station's ``.../sent`` publisher.
+        stop: Set by the signal handler.
+        on_wait: Called once if no subscriber matched within 0.2 s.
+        timeout_s: Give up after this long [s]; 0 = wait until ``stop``.
+
+    Returns:
+        Whether a subscriber matched (False: stopped or timed out).
+    """
+    t_end = time.monotonic() + timeout_s if timeout_s > 0 else float("inf")
+    t_say = time.monotonic() + 0.2
+    said = False
+    while not pub.matching_status.matching:
+        if stop.is_set() or time.monotonic() > t_end:
+            return False
+        if not said and time.monotonic() > t_say:
+            on_wait()
+            said = True
+        stop.wait(0.005)
+    return True

@@ -33,7 +33,6 @@ Usage::
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import gc
 import json
@@ -41,7 +40,6 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -51,7 +49,7 @@ from common.config import Config, resolve, to_dict
 from common.core import AppliedCommand, PlayoutBuffer, slave_apply, slave_init, slave_receive
 from common.core import slave_step as core_slave_step
 from common.errors import UserError
-from common.messages import Command, Feedback, MessageError, SlaveState, keys, validate_pair
+from common.messages import Command, Feedback, SlaveState, keys, validate_pair
 from common.recorder import ThreadedRecorder, install_shutdown_signals
 from common.setup import device_disturbance, device_robot, reference_from_config, slave_params
 from slave_station.runtime import (
@@ -59,6 +57,7 @@ from slave_station.runtime import (
     NS_PER_S,
     RECORDER_BATCH,
     DeadlineLoop,
+    Inbox,
     Reporter,
     Sender,
     StationParser,
@@ -70,6 +69,7 @@ from slave_station.runtime import (
     set_realtime,
     set_realtime_threads,
     timing_line,
+    wait_for_relay,
 )
 
 NAME = "teleop-slave"
@@ -94,54 +94,6 @@ def initial_position(config: Config) -> np.ndarray:
     robot = device_robot(config, "master")
     q0 = reference_from_config(config, robot).q_rad[0]
     return q0 + np.asarray(config.slave.initial_offset_rad)
-
-
-class CommandInbox:
-    """Subscriber callback target: decode and enqueue, never block (deque append)."""
-
-    def __init__(self) -> None:
-        self.items: collections.deque[tuple[int, bytes, Command | None]] = collections.deque()
-
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: local receive time, bytes, decoded command (None if malformed)."""
-        t = time.monotonic_ns()
-        data = sample.payload.to_bytes()
-        try:
-            cmd: Command | None = Command.decode(data)
-        except MessageError:
-            cmd = None
-        self.items.append((t, data, cmd))
-
-
-def wait_for_relay(
-    pub: zenoh.Publisher, stop: threading.Event, on_wait: Callable[[], None], timeout_s: float = 0.0
-) -> bool:
-    """Block until ``pub`` has a matching subscriber: the relay's ``teleop/*/DIR/sent``.
-
-    The relay's router accepts clients before its subscribers are declared; whatever a
-    station publishes in that window (up to ~0.3 s on a loaded host) has no route and is
-    silently discarded, and the stations already see each other's liveliness tokens.
-
-    Args:
-        pub: The station's ``.../sent`` publisher.
-        stop: Set by the signal handler.
-        on_wait: Called once if no subscriber matched within 0.2 s.
-        timeout_s: Give up after this long [s]; 0 = wait until ``stop``.
-
-    Returns:
-        Whether a subscriber matched (False: stopped or timed out).
-    """
-    t_end = time.monotonic() + timeout_s if timeout_s > 0 else float("inf")
-    t_say = time.monotonic() + 0.2
-    said = False
-    while not pub.matching_status.matching:
-        if stop.is_set() or time.monotonic() > t_end:
-            return False
-        if not said and time.monotonic() > t_say:
-            on_wait()
-            said = True
-        stop.wait(0.005)
-    return True
 
 
 def run(args: Any, config: Config) -> int:
@@ -198,7 +150,7 @@ def run(args: Any, config: Config) -> int:
         )
         if session is None:
             return 0
-        inbox = CommandInbox()
+        inbox = Inbox(Command)
         sub = session.declare_subscriber(k.m2s_delivered, inbox.on_sample)
         pub = session.declare_publisher(
             k.s2m_sent,
