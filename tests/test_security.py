@@ -171,9 +171,10 @@ def twin(tmp_path_factory, pki) -> Path:
 
 @pytest.fixture
 def secure_relay(pki, tmp_path):
-    """A secure relay process (zero delay); yields (endpoint, Proc)."""
+    """A secure relay process (zero delay, blocking like teleop-demo); yields (endpoint, Proc)."""
     endpoint = f"tls/127.0.0.1:{free_port()}"
     args = ["-m", "netem.relay", "--listen", endpoint, "--security", str(pki)]
+    args += ["--congestion", "block"]
     relay = Proc([*args, "--delay", "constant:0"], tmp_path, "relay")
     try:
         assert wait_for(lambda: "listening on" in relay.stderr(), 15), relay.stderr()
