@@ -58,7 +58,8 @@ def write_log(path: Path, messages: int) -> float:
             w(ch["fs"], t, fb)
             c = Command(t, 1, i, q, q, q, q, q, 0).encode()
             w(ch["cs"], t, c)
-            w(ch["ms"], t, MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1).encode())
+            state = MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1, 0)
+            w(ch["ms"], t, state.encode())
             cmds[i % ring] = c
             fbs[i % ring] = fb
     return time.perf_counter() - t0

@@ -39,6 +39,8 @@ Pair = tuple[float, float]
 ZERO: Pair = (0.0, 0.0)
 # Without a valid command for this many watchdog periods, the transit baseline resets. [-]
 REBASELINE_WATCHDOGS = 10
+# A feedback stream silent for this long may be replaced by another slave epoch. [ns]
+FEEDBACK_GONE_NS = 500_000_000
 # Velocity references beyond this are out of range. [rad/s]
 MAX_COMMAND_SPEED_RAD_S = 100.0
 
@@ -136,6 +138,7 @@ class MasterCoreState(NamedTuple):
     w_d: Pair  # newest delayed slave velocity [rad/s]
     fb_cmd_seq: int  # echo carried by that feedback
     rejected: int  # feedback messages rejected (stale or non-finite)
+    fb_time_ns: int = 0  # local time the newest feedback was accepted [ns]
 
 
 class MasterOutput(NamedTuple):
@@ -163,20 +166,16 @@ def master_init(params: MasterParams, q0: Pair, dq0: Pair = ZERO) -> MasterCoreS
     )
 
 
-def master_receive(
-    state: MasterCoreState,
-    epoch: int,
-    seq: int,
-    cmd_seq: int,
-    q: Pair,
-    dq: Pair,
-) -> tuple[MasterCoreState, bool]:
-    """Keep the newest valid feedback by sequence number.
+def check_feedback(
+    state: MasterCoreState, epoch: int, seq: int, q: Pair, dq: Pair, t_ns: int
+) -> str:
+    """Why an arriving feedback must be rejected at local time ``t_ns``, or ''.
 
-    A feedback from a new slave epoch (restarted slave) replaces the old stream.
-
-    Returns:
-        The new state and whether the feedback was accepted.
+    Checked on arrival, before the delay regulator, so that stale, replayed, non-finite or
+    foreign messages cannot move the regulator's timeline. Reasons: ``non-finite``,
+    ``not-newer`` (seq not above the newest accepted of the same slave epoch),
+    ``foreign-epoch`` (another slave while the current one still reports: a new epoch is
+    accepted only after ``FEEDBACK_GONE_NS`` without feedback, e.g. a restarted slave).
     """
     if not (
         math.isfinite(q[0])
@@ -184,8 +183,41 @@ def master_receive(
         and math.isfinite(dq[0])
         and math.isfinite(dq[1])
     ):
-        return state._replace(rejected=state.rejected + 1), False
-    if epoch == state.fb_epoch and seq <= state.fb_seq:
+        return "non-finite"
+    if epoch == state.fb_epoch:
+        if seq <= state.fb_seq:
+            return "not-newer"
+    elif state.fb_seq >= 0 and t_ns - state.fb_time_ns < FEEDBACK_GONE_NS:
+        return "foreign-epoch"
+    return ""
+
+
+def master_receive(
+    state: MasterCoreState,
+    epoch: int,
+    seq: int,
+    cmd_seq: int,
+    q: Pair,
+    dq: Pair,
+    t_ns: int = 0,
+) -> tuple[MasterCoreState, bool]:
+    """Keep the newest valid feedback by sequence number (released by the regulator).
+
+    A feedback from a new slave epoch (restarted slave) replaces the old stream.
+
+    Args:
+        state: current state.
+        epoch: the slave's epoch.
+        seq: the feedback's seq.
+        cmd_seq: the echo of the command the slave applied.
+        q: slave joint position. [rad]
+        dq: slave joint velocity. [rad/s]
+        t_ns: local time. [ns]
+
+    Returns:
+        The new state and whether the feedback was accepted.
+    """
+    if check_feedback(state, epoch, seq, q, dq, t_ns) not in ("", "foreign-epoch"):
         return state._replace(rejected=state.rejected + 1), False
     return (
         MasterCoreState(
@@ -199,6 +231,7 @@ def master_receive(
             (float(dq[0]), float(dq[1])),
             cmd_seq,
             state.rejected,
+            t_ns,
         ),
         True,
     )
@@ -247,6 +280,7 @@ def master_step(
         state.w_d,
         state.fb_cmd_seq,
         state.rejected,
+        state.fb_time_ns,
     )
     return new, MasterOutput(out, tau_motor, tau_hat)
 

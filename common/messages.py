@@ -381,6 +381,9 @@ class MasterState(Message):
     fb_seq: Int64
     # Measured round trip [ns], -1 unknown.
     rtt_ns: Int64
+    # Feedback rejected so far: malformed payloads plus the core's rejections (stale
+    # seq, non-finite values).
+    rejected_total: UInt64
 
 
 @message("SlaveState")

@@ -26,6 +26,7 @@ from common.config import Config
 from common.core import (
     AppliedCommand,
     PlayoutBuffer,
+    check_feedback,
     master_init,
     master_receive,
     master_step,
@@ -210,11 +211,15 @@ def run(
         # ---- master station
         for release_ns, seq in line_s2m.pop_due_entries(t_ns):
             s2m_deliv.append((release_ns, seq))
-            playout_m.push(seq, seq, t_ns)
+            _, fq, fdq = feedback[seq]
+            if check_feedback(ms, SIM_EPOCH, seq, fq, fdq, t_ns):
+                ms = ms._replace(rejected=ms.rejected + 1)
+            else:
+                playout_m.push(seq, seq, t_ns)
         due = playout_m.pop_due(t_ns)
         if due is not None:
             echo, fq, fdq = feedback[due]
-            ms, _ = master_receive(ms, SIM_EPOCH, due, echo, fq, fdq)
+            ms, _ = master_receive(ms, SIM_EPOCH, due, echo, fq, fdq, t_ns)
         # operator hand on the master handle (force sensed, see common.core)
         x0, x1, j11, j12, j21, j22 = handle_m(qm0, qm1)
         xr0, xr1 = x_ref_all[k if k < n_ref else n_ref - 1]

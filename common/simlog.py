@@ -154,6 +154,7 @@ def write_mcap(result: SimResult, path: str | Path, pair: str = "default") -> in
                     loop_late_ns=0,
                     fb_seq=int(log.fb_seq[k]),
                     rtt_ns=(k - cmd_seq) * dt_ns if cmd_seq >= 0 else -1,
+                    rejected_total=0,
                 ).encode(),
             )
             write(

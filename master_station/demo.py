@@ -31,7 +31,7 @@ from common.channel import DEFAULT_SPEC, parse_profile_argument
 from common.config import METHODS, REFERENCES, resolve
 from common.errors import UserError
 from common.logread import decode_record, iter_records
-from common.messages import keys, validate_pair
+from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe, tracking_metrics
 from netem.relay import DEFAULT_LISTEN, validate_endpoint
 from slave_station.runtime import TOLERANCE_NS, StationParser, nonneg_float
@@ -97,10 +97,17 @@ def _loop_fraction(stamps: np.ndarray, period_ns: int) -> float:
 
 
 def _ids(path: Path, topic: str) -> dict[tuple[int, int], int]:
-    """(epoch, seq) of every message on ``topic`` -> its log time [ns] (first copy)."""
+    """(epoch, seq) of every valid message on ``topic`` -> its log time [ns] (first copy).
+
+    Recorded bytes that do not decode (hostile or corrupt payloads, which the relay
+    forwards and the stations record as received) are skipped.
+    """
     ids: dict[tuple[int, int], int] = {}
     for r in iter_records(path, [topic]):
-        m = decode_record(r.topic, r.data, r.schema_name)
+        try:
+            m = decode_record(r.topic, r.data, r.schema_name)
+        except MessageError:
+            continue
         ids.setdefault((m.epoch, m.seq), r.log_time_ns)
     return ids
 

@@ -39,7 +39,13 @@ import zenoh
 
 from common.channel import DEFAULT_SPEC, format_spec, parse_profile_argument
 from common.config import METHODS, REFERENCES, Config, resolve, to_dict
-from common.core import PlayoutBuffer, master_init, master_receive, master_step
+from common.core import (
+    PlayoutBuffer,
+    check_feedback,
+    master_init,
+    master_receive,
+    master_step,
+)
 from common.errors import UserError
 from common.messages import (
     NO_SEQ,
@@ -290,6 +296,11 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
                 if fb is None:
                     malformed += 1
                     continue
+                # Judged on arrival, before the regulator: a stale, non-finite or foreign
+                # message must not move its timeline.
+                if check_feedback(ms, fb.epoch, fb.seq, fb.q_rad, fb.dq_rad_s, t_tick):
+                    ms = ms._replace(rejected=ms.rejected + 1)
+                    continue
                 if fb.epoch != play_epoch:  # a (re)started slave: new timeline
                     playout.reset()
                     play_epoch = fb.epoch
@@ -300,7 +311,9 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
             due = playout.pop_due(t_tick)
             if due is not None:
                 echo = due.cmd_seq if due.cmd_epoch == epoch else NO_SEQ
-                ms, _ = master_receive(ms, due.epoch, due.seq, echo, due.q_rad, due.dq_rad_s)
+                ms, _ = master_receive(
+                    ms, due.epoch, due.seq, echo, due.q_rad, due.dq_rad_s, t_tick
+                )
             # 2. operator hand and law
             x_m = fk(q_m)
             jac_m = jac(q_m)
@@ -345,6 +358,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
                 loop_late_ns=late,
                 fb_seq=ms.fb_seq,
                 rtt_ns=rtt_ns,
+                rejected_total=malformed + ms.rejected,
             )
             write(ch_state, t_ns, st.encode())
             # 4. plant over the period, inputs held
@@ -378,7 +392,11 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         rec.close()
         rs = rec.stats()
         print(timing_line(NAME, timing), flush=True)
-        print(f"{NAME}: sent {kk} of {n} commands, malformed feedback {malformed}", flush=True)
+        print(
+            f"{NAME}: sent {kk} of {n} commands, malformed feedback {malformed}, "
+            f"rejected feedback {ms.rejected}",
+            flush=True,
+        )
         print(
             f"{NAME}: recorded {kk} commands, {kk} states, {n_rx} feedback received "
             f"(recorder wrote {rs.messages_written}, dropped {rs.messages_dropped}); "

@@ -18,6 +18,9 @@ Threads (``../shared/reference/netem.md`` Sec. 8):
   (actual minus scheduled release) is counted.
 * Bounded: the delay line holds ``--capacity`` messages (drop-newest, counted), the
   recorder queue ``--record-queue`` (counted).
+* Size limit (``--max-payload-bytes``, default 4096): larger payloads are not forwarded
+  and are counted (``oversize``); forwarding a 1 MiB payload would hold a station's link
+  for milliseconds and delay the real traffic queued behind it.
 * Rate limit (``--max-rate-hz``): per stream (pair and direction) the relay estimates
   the arrival rate (last 0.1 s window, or the current one if higher) and, above the
   limit, sheds each arriving message at random with probability ``1 - limit / rate``
@@ -50,7 +53,7 @@ Usage::
     teleop-netem [--listen tcp/127.0.0.1:7447] [--delay SPEC|FILE.toml]
                  [--delay-m2s SPEC] [--delay-s2m SPEC] [--seed N] [--pair P ...]
                  [--record PATH.mcap] [--security DIR (with --listen tls/HOST:PORT)]
-                 [--max-rate-hz 3000] [--capacity 8192]
+                 [--max-rate-hz 3000] [--max-payload-bytes 4096] [--capacity 8192]
     teleop-netem set --connect tcp/127.0.0.1:7447 [--pair P] [--direction both] --delay SPEC
 """
 
@@ -107,6 +110,8 @@ RECORDER_BATCH = 8
 # Rate limit per stream: 3x the stations' 1 kHz [messages/s]; arrival-rate window [ns];
 # shortest span a rate is estimated over [ns]: a catch-up burst of 150 at once is no flood.
 DEFAULT_MAX_RATE_HZ = 3000.0
+# Larger payloads are not forwarded (teleop messages are at most a few hundred bytes). [B]
+DEFAULT_MAX_PAYLOAD_BYTES = 4096
 _RATE_WINDOW_NS = 100_000_000
 _RATE_MIN_SPAN_NS = 50_000_000
 # Link lease of the relay and the stations [ms] (zenoh's default, for comparison).
@@ -175,6 +180,7 @@ class DirectionStats:
     lost: int = 0
     dropped: int = 0
     shed: int = 0
+    oversize: int = 0
     duplicated: int = 0
     publish_errors: int = 0
     lateness_ns: array.array = field(default_factory=lambda: array.array("q"))
@@ -215,6 +221,7 @@ class DirectionStats:
             "lost": self.lost,
             "dropped": self.dropped,
             "shed": self.shed,
+            "oversize": self.oversize,
             "duplicated": self.duplicated,
             "publish_errors": self.publish_errors,
             "lateness_p50_s": pct(0.50),
@@ -280,6 +287,7 @@ class Relay:
         congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
         rt_priority: int = 0,
         max_rate_hz: float = 0.0,
+        max_payload_bytes: int = 0,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.session = session
@@ -289,6 +297,7 @@ class Relay:
         self.congestion = congestion
         self.rt_priority = rt_priority
         self.max_rate_hz = float(max_rate_hz)
+        self.max_payload_bytes = int(max_payload_bytes)
         self._clock_ns = clock_ns
         self._defaults = dict(profiles)
         self._pair_overrides: dict[tuple[str, str], ChannelProfile] = {}
@@ -355,6 +364,7 @@ class Relay:
         clock_ns = self._clock_ns
         streams = self._streams
         limit_per_ns = self.max_rate_hz * 1e-9
+        max_bytes = self.max_payload_bytes
 
         def on_sample(sample: zenoh.Sample) -> None:
             t_in = clock_ns()
@@ -365,6 +375,12 @@ class Relay:
                 if stream is None:
                     return
             payload = sample.payload
+            if max_bytes and len(payload) > max_bytes:
+                # Forwarding a huge payload holds the station's link for milliseconds and
+                # delays the real traffic behind it; no teleop message is near this size.
+                with cond:
+                    stats.oversize += 1
+                return
             item_meta = (sample.encoding, sample.attachment, sample.timestamp, sample.priority)
             with cond:
                 if limit_per_ns > 0.0 and _shed(stream, t_in, limit_per_ns):
@@ -670,7 +686,8 @@ class Relay:
             s = self.stats[d].summary()
             lines.append(
                 f"teleop-netem {d}: in={s['in']} out={s['out']} lost={s['lost']} "
-                f"dropped={s['dropped']} shed={s['shed']} duplicated={s['duplicated']} "
+                f"dropped={s['dropped']} shed={s['shed']} oversize={s['oversize']} "
+                f"duplicated={s['duplicated']} "
                 f"errors={s['publish_errors']} | lateness p50={_us(s['lateness_p50_s'])} "
                 f"p99={_us(s['lateness_p99_s'])} max={_us(s['lateness_max_s'])} | "
                 f"delay mean={_ms(s['delay_mean_s'])} std={_ms(s['delay_std_s'])} "
@@ -802,6 +819,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="per-stream intake rate limit [messages/s] (pair and direction); above it "
         "arrivals are shed at random to keep about this rate, and counted; 0 = unlimited "
         "(default %(default)s)",
+    )
+    p.add_argument(
+        "--max-payload-bytes",
+        type=_nonneg_int,
+        default=DEFAULT_MAX_PAYLOAD_BYTES,
+        help="payloads larger than this are not forwarded (counted as oversize); 0 = no "
+        "limit (default %(default)s; the largest teleop message is 228 bytes)",
     )
     p.add_argument(
         "--record-queue",
@@ -981,6 +1005,7 @@ def _serve(
             congestion=congestion,
             rt_priority=args.rt_priority,
             max_rate_hz=args.max_rate_hz,
+            max_payload_bytes=args.max_payload_bytes,
         )
         relay.start()
         if args.rt_priority > 1:
