@@ -68,11 +68,11 @@ from slave_station.runtime import (
     NS_PER_S,
     RECORDER_BATCH,
     DeadlineLoop,
-    Inbox,
     Sender,
     StationParser,
     add_station_arguments,
     client_config,
+    declare_station_io,
     nonneg_float,
     open_session,
     random_epoch,
@@ -229,17 +229,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         session = open_session(conf, stop, lambda: _say(f"connecting to relay at {args.connect}"))
         if session is None:
             return 0
-        inbox = Inbox(Feedback)
-        sub = session.declare_subscriber(k.s2m_delivered, inbox.on_sample)
-        pub = session.declare_publisher(
-            k.m2s_sent,
-            # BLOCK: DROP gave up after zenoh's 1 ms wait_before_drop while the TX thread
-            # was starved by CPU load (215 of 10,000 commands lost on one run); express: no
-            # batching delay on a 1 kHz stream (zenoh.md Sec. 5.1-5.2).
-            express=True,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            encoding=zenoh.Encoding.APPLICATION_CDR,
-        )
+        inbox, sub, pub = declare_station_io(session, k.s2m_delivered, Feedback, k.m2s_sent)
         token = session.liveliness().declare_token(f"teleop/{pair}/@live/master")
 
         def on_event(t_ns: int, level: str, text: str) -> None:

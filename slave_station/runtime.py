@@ -478,3 +478,23 @@ def wait_for_relay(
             said = True
         stop.wait(0.005)
     return True
+
+
+def declare_station_io(
+    session: zenoh.Session, receive_key: str, message_type: Any, send_key: str
+) -> tuple[Inbox, zenoh.Subscriber, zenoh.Publisher]:
+    """The station's subscriber (into an :class:`Inbox`) and its 1 kHz publisher.
+
+    The publisher uses BLOCK: DROP gave up after zenoh's 1 ms ``wait_before_drop`` while
+    the TX thread was starved by CPU load (215 of 10,000 commands lost on one run); and
+    express: no batching delay on a 1 kHz stream (zenoh.md Sec. 5.1-5.2).
+    """
+    inbox = Inbox(message_type)
+    sub = session.declare_subscriber(receive_key, inbox.on_sample)
+    pub = session.declare_publisher(
+        send_key,
+        express=True,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        encoding=zenoh.Encoding.APPLICATION_CDR,
+    )
+    return inbox, sub, pub

@@ -57,12 +57,12 @@ from slave_station.runtime import (
     NS_PER_S,
     RECORDER_BATCH,
     DeadlineLoop,
-    Inbox,
     Reporter,
     Sender,
     StationParser,
     add_station_arguments,
     client_config,
+    declare_station_io,
     nonneg_float,
     open_session,
     random_epoch,
@@ -150,17 +150,7 @@ def run(args: Any, config: Config) -> int:
         )
         if session is None:
             return 0
-        inbox = Inbox(Command)
-        sub = session.declare_subscriber(k.m2s_delivered, inbox.on_sample)
-        pub = session.declare_publisher(
-            k.s2m_sent,
-            # BLOCK: DROP gave up after zenoh's 1 ms wait_before_drop while the TX thread
-            # was starved by CPU load (215 of 10,000 feedback lost on one run); express: no
-            # batching delay on a 1 kHz stream (zenoh.md Sec. 5.1-5.2).
-            express=True,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            encoding=zenoh.Encoding.APPLICATION_CDR,
-        )
+        inbox, sub, pub = declare_station_io(session, k.m2s_delivered, Command, k.s2m_sent)
         if not wait_for_relay(
             pub,
             stop,
