@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -93,13 +94,25 @@ def guarded(prog: str, body: Callable[[], int]) -> int:
         return 1
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
+    """Argparse type: a finite number > 0."""
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not v > 0 or v != v or v == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    """Argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
     return v
 
 
@@ -125,7 +138,7 @@ def _sim_parser() -> ArgumentParser:
     add_delay_arguments(p)
     p.add_argument("--seed", type=_seed, help="random seed of the channel (default 0)")
     p.add_argument(
-        "--duration-s", type=_positive_float, help="simulated time (default: reference + hold)"
+        "--duration-s", type=positive_float, help="simulated time (default: reference + hold)"
     )
     p.add_argument("--summary", metavar="PATH.json", help="write the summary JSON here")
     p.add_argument("--mcap", metavar="PATH.mcap", help="write the MCAP log here")

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from common.cli import ArgumentParser, guarded
+from common.cli import ArgumentParser, guarded, nonneg_float, positive_float
 from common.errors import UserError
 from common.logread import Record, decode_record, iter_records, read_metadata
 from common.messages import MessageError
@@ -1431,26 +1431,6 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
 # --------------------------------------------------------------------------- parser
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
-
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
-
-
 def build_parser() -> ArgumentParser:
     """Parser of ``teleop-replay``."""
     p = ArgumentParser(
@@ -1478,12 +1458,20 @@ def build_parser() -> ArgumentParser:
 
     s = sub.add_parser("play", help="republish on Zenoh with the recorded timing")
     s.add_argument("files", nargs="+", metavar="FILE")
-    s.add_argument("--rate", type=_positive, default=1.0, help="speed factor (default 1)")
+    s.add_argument("--rate", type=positive_float, default=1.0, help="speed factor (default 1)")
     s.add_argument(
-        "--start-offset", type=_nonneg, default=0.0, metavar="S", help="skip the first S seconds"
+        "--start-offset",
+        type=nonneg_float,
+        default=0.0,
+        metavar="S",
+        help="skip the first S seconds",
     )  # noqa: E501
     s.add_argument(
-        "--duration", type=_positive, default=None, metavar="S", help="play S seconds of log time"
+        "--duration",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="play S seconds of log time",
     )  # noqa: E501
     s.add_argument(
         "--topics", nargs="+", default=[], metavar="PATTERN", help="only these topics (glob)"
@@ -1507,7 +1495,7 @@ def build_parser() -> ArgumentParser:
     s.add_argument("--mode", choices=("client", "peer"))
     s.add_argument("--zenoh-config", metavar="FILE.json5")
     s.add_argument(
-        "--wait-s", type=_nonneg, default=0.5, help="wait for subscribers before playing"
+        "--wait-s", type=nonneg_float, default=0.5, help="wait for subscribers before playing"
     )  # noqa: E501
     s.add_argument("--stats", metavar="FILE.json", help="write the timing summary here")
     s.add_argument("--congestion", choices=("block", "drop"), default="block")
