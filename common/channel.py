@@ -64,7 +64,7 @@ import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -330,9 +330,8 @@ class ChannelProfile:
 DEFAULT_PROFILE = ChannelProfile()
 
 
-@dataclass(frozen=True, slots=True)
-class ChannelState:
-    """Mutable-by-replacement state of one channel direction.
+class ChannelState(NamedTuple):
+    """Immutable state of one channel direction (a NamedTuple: cheap on the hot path).
 
     Attributes:
         start_ns: Time of the first message (trace origin) [ns]; None before it.
@@ -398,8 +397,7 @@ class ChannelRngs:
         return cls(*gens)
 
 
-@dataclass(frozen=True, slots=True)
-class DrawResult:
+class DrawResult(NamedTuple):
     """Full outcome of one :func:`draw_detailed` call.
 
     Attributes:
@@ -773,7 +771,7 @@ def parse_loss(text: str) -> LossModel | None:
     if not sep or kind not in ("bernoulli", "gilbert"):
         raise UserError(f"bad loss spec {text!r}: expected {forms}")
     parts = [p.strip() for p in body.split(",")]
-    want = (1,) if kind == "bernoulli" else (2, 4)
+    want = {"bernoulli": (1,), "gilbert": (2, 4)}[kind]
     if len(parts) not in want:
         raise UserError(f"bad loss spec {text!r}: expected {forms}")
     try:

@@ -102,12 +102,17 @@ def dob_step(
     Returns:
         The new state and the estimate tau_dis_hat per joint. [N m]
     """
-    a = params.pole
-    al0, al1 = params.alpha
-    ib0, ib1 = params.inv_beta
-    w0, w1 = state.dq_prev
-    d0 = tau_applied_prev[0] - (dq[0] - al0 * w0) * ib0
-    d1 = tau_applied_prev[1] - (dq[1] - al1 * w1) * ib1
-    t0 = a * state.tau_hat[0] + (1.0 - a) * d0
-    t1 = a * state.tau_hat[1] + (1.0 - a) * d1
-    return DobState(tau_hat=(t0, t1), dq_prev=(float(dq[0]), float(dq[1]))), (t0, t1)
+    # Annotated locals are C doubles when the module is compiled (setup.py).
+    a: float = params.pole
+    al0: float = params.alpha[0]
+    al1: float = params.alpha[1]
+    ib0: float = params.inv_beta[0]
+    ib1: float = params.inv_beta[1]
+    v0: float = dq[0]
+    v1: float = dq[1]
+    d0: float = tau_applied_prev[0] - (v0 - al0 * state.dq_prev[0]) * ib0
+    d1: float = tau_applied_prev[1] - (v1 - al1 * state.dq_prev[1]) * ib1
+    t0: float = a * state.tau_hat[0] + (1.0 - a) * d0
+    t1: float = a * state.tau_hat[1] + (1.0 - a) * d1
+    tau_hat = (t0, t1)
+    return DobState(tau_hat, (v0, v1)), tau_hat

@@ -473,9 +473,16 @@ class Robot:
         Returns:
             (q1, q2, dq1, dq2) after the step.
         """
+        m11: float
+        m12: float
+        m22: float
+        r1: float
+        r2: float
+        b1: float = self._b1
+        b2: float = self._b2
         m11, m12, m22, r1, r2 = self._core(q1, q2, dq1, dq2, fx, fy)
-        r1 += t1 - self._b1 * dq1
-        r2 += t2 - self._b2 * dq2
+        r1 += t1 - b1 * dq1
+        r2 += t2 - b2 * dq2
         inv_det = 1.0 / (m11 * m22 - m12 * m12)
         v1 = dq1 + dt_s * (m22 * r1 - m12 * r2) * inv_det
         v2 = dq2 + dt_s * (m11 * r2 - m12 * r1) * inv_det
@@ -833,14 +840,22 @@ class Pantograph(Robot):
         Returns:
             (c1, s1, c5, s5, x3, e2x, e2y, e3x, e3y, y3) with e2, e3 the distal unit vectors.
         """
+        # Annotated locals are C doubles when the module is compiled (setup.py).
+        a1: float
+        a2: float
+        a3: float
+        a4: float
+        a5: float
         a1, a2, a3, a4, a5 = self._a
-        c1, s1 = math.cos(t1), math.sin(t1)
-        c5, s5 = math.cos(t5), math.sin(t5)
+        c1: float = math.cos(t1)
+        s1: float = math.sin(t1)
+        c5: float = math.cos(t5)
+        s5: float = math.sin(t5)
         x2, y2 = a1 * c1, a1 * s1
         x4, y4 = a4 * c5 - a5, a4 * s5
         dx, dy = x4 - x2, y4 - y2
         d2 = dx * dx + dy * dy
-        d = math.sqrt(d2)
+        d: float = math.sqrt(d2)
         if not d > 0.0:
             raise UserError("pantograph elbows coincide (|P4 - P2| = 0): singular configuration")
         b = (a2 * a2 - a3 * a3 + d2) / (2.0 * d)
@@ -850,7 +865,7 @@ class Pantograph(Robot):
                 f"pantograph configuration ({t1:.4g}, {t5:.4g}) rad cannot be assembled "
                 f"(|P4 - P2| = {d:.4g} m)"
             )
-        h = math.sqrt(h2)
+        h: float = math.sqrt(h2)
         bd, hd = b / d, h / d
         x3 = x2 + bd * dx + hd * dy
         y3 = y2 + bd * dy - hd * dx
@@ -860,8 +875,18 @@ class Pantograph(Robot):
 
     def _rates(self, k: tuple[float, ...]) -> tuple[float, ...]:
         """Passive-rate coefficients d(phi2, phi3)/d(theta1, theta5) and 1/(a s)."""
-        a1, a2, a3, a4, _ = self._a
-        c1, s1, c5, s5, _, e2x, e2y, e3x, e3y, _ = k
+        a1: float = self._a[0]
+        a2: float = self._a[1]
+        a3: float = self._a[2]
+        a4: float = self._a[3]
+        c1: float = k[0]
+        s1: float = k[1]
+        c5: float = k[2]
+        s5: float = k[3]
+        e2x: float = k[5]
+        e2y: float = k[6]
+        e3x: float = k[7]
+        e3y: float = k[8]
         sd = e2x * e3y - e2y * e3x  # sin(phi3 - phi2)
         if not abs(sd) >= _SINGULAR_SIN:  # also catches NaN
             raise UserError("pantograph at a boundary singularity (distal links aligned)")
@@ -946,9 +971,15 @@ class Pantograph(Robot):
     ) -> tuple[float, float, float, float, float, float]:
         """Handle position and Jacobian on plain floats: (x, y, J11, J12, J21, J22)."""
         k = self._fk(q1, q2)
-        p21, p25 = self._rates(k)[:2]
-        a1, a2 = self._a[0], self._a[1]
-        c1, s1, e2x, e2y = k[0], k[1], k[5], k[6]
+        rates = self._rates(k)
+        p21: float = rates[0]
+        p25: float = rates[1]
+        a1: float = self._a[0]
+        a2: float = self._a[1]
+        c1: float = k[0]
+        s1: float = k[1]
+        e2x: float = k[5]
+        e2y: float = k[6]
         return (
             k[4],
             k[9],
@@ -992,12 +1023,35 @@ class Pantograph(Robot):
     def _core(
         self, q1: float, q2: float, dq1: float, dq2: float, fx: float, fy: float
     ) -> tuple[float, float, float, float, float]:
+        # Declared floats: C doubles when compiled (setup.py), plain hints otherwise.
+        a1: float
+        a2: float
+        a3: float
+        a4: float
+        c1: float
+        s1: float
+        c5: float
+        s5: float
+        e2x: float
+        e2y: float
+        e3x: float
+        e3y: float
+        p21: float
+        p25: float
+        p31: float
+        p35: float
+        k2: float
+        k3: float
+        b0: float
+        b1: float
+        b2: float
+        b3: float
         a1, a2, a3, a4, _ = self._a
         k = self._fk(q1, q2)
         c1, s1, c5, s5, _, e2x, e2y, e3x, e3y, _ = k
         p21, p25, p31, p35, k2, k3 = self._rates(k)
-        phi2 = math.atan2(e2y, e2x)
-        phi3 = math.atan2(e3y, e3x)
+        phi2: float = math.atan2(e2y, e2x)
+        phi3: float = math.atan2(e3y, e3x)
         w2 = p21 * dq1 + p25 * dq2  # dphi2 [rad/s]
         w3 = p31 * dq1 + p35 * dq2  # dphi3 [rad/s]
         # r = a1 dq1^2 e(theta1) + a2 w2^2 e2 - a4 dq2^2 e(theta5) - a3 w3^2 e3
@@ -1019,8 +1073,13 @@ class Pantograph(Robot):
         af[3] = (rx * e2x + ry * e2y) * k3
         mm = pin.crba(self.model, self.data, qf).tolist()
         b0, b1, b2, b3 = pin.rnea(self.model, self.data, qf, vf, af).tolist()
-        ma, mb, md = mm[0][0], mm[0][1], mm[1][1]  # chain L block
-        me, mf, mg = mm[2][2], mm[2][3], mm[3][3]  # chain R block
+        row0, row1, row2, row3 = mm
+        ma: float = row0[0]  # chain L block
+        mb: float = row0[1]
+        md: float = row1[1]
+        me: float = row2[2]  # chain R block
+        mf: float = row2[3]
+        mg: float = row3[3]
         sg1, sg2 = p21 - 1.0, p25  # S rows of psi2
         rh1, rh2 = p31, p35 - 1.0  # S rows of psi3
         m11 = ma + 2.0 * mb * sg1 + md * sg1 * sg1 + mg * rh1 * rh1

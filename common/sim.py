@@ -15,8 +15,10 @@ same seed gives the same bytes: no clock is read except to report ``wall_s``.
 
 from __future__ import annotations
 
+import gc
 import math
 import time
+from array import array
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -52,6 +54,17 @@ NS_PER_S = 1_000_000_000
 DIVERGED_RAD = 3.0
 # Both stations' epochs in simulation (fixed: the run is deterministic).
 SIM_EPOCH = 1
+# Layout of the per-period record buffers of :func:`run`; pairs take two columns.
+MASTER_COLUMNS = (
+    *("q_m", "q_m_1", "dq_m", "dq_m_1", "f_hand", "f_hand_1", "fb_seq"),
+    *("p_est", "p_est_1", "w_est", "w_est_1", "p_d", "p_d_1"),
+    *("tau_m", "tau_m_1", "tau_dis_m", "tau_dis_m_1"),
+    *("u", "u_1", "cmd_q_ref", "cmd_q_ref_1", "cmd_kp", "cmd_kp_1", "cmd_kd", "cmd_kd_1"),
+)
+SLAVE_COLUMNS = (
+    *("q_s", "q_s_1", "dq_s", "dq_s_1", "cmd_seq", "fb_flags"),
+    *("tau_s", "tau_s_1", "tau_dis_s", "tau_dis_s_1"),
+)
 
 
 class SimLog(NamedTuple):
@@ -165,18 +178,16 @@ def run(
     k_h = config.operator.stiffness_n_per_m
     b_h = config.operator.damping_ns_per_m
 
-    # Per-period records, turned into arrays after the loop.
-    m_rows: list[tuple[float, ...]] = []  # q_m, dq_m, f_hand, fb_seq
-    m_out: list[Any] = []  # MasterOutput
-    m_pd: list[tuple[float, float]] = []
-    s_rows: list[tuple[float, float, float, float]] = []  # q_s, dq_s
-    s_out: list[Any] = []  # SlaveOutput
-    m2s_delay: list[int] = []
-    s2m_delay: list[int] = []
-    m2s_deliv: list[tuple[int, int]] = []
-    s2m_deliv: list[tuple[int, int]] = []
-    commands: list[AppliedCommand] = []
-    feedback: list[tuple[int, tuple[float, float], tuple[float, float]]] = []
+    # Per-period records as flat float buffers (MASTER_COLUMNS, SLAVE_COLUMNS), turned into
+    # arrays after the loop: no per-period object outlives its period, so the loop reuses
+    # warm memory. Messages in flight travel inside the delay lines and regulators.
+    m_buf = array("d")
+    s_buf = array("d")
+    m2s_delay = array("q")
+    s2m_delay = array("q")
+    m2s_deliv = array("q")  # release_ns, seq, ...
+    s2m_deliv = array("q")
+    last_flags = 0
     x_ref_all = reference.x_m.tolist()
     dx_ref_all = reference.dx_m_s.tolist()
     n_ref = len(x_ref_all)
@@ -187,119 +198,129 @@ def run(
     disturb_m, disturb_s = dist_m.active, dist_s.active
     diverged = False
 
-    k = 0
-    for k in range(n):
-        t_ns = k * dt_ns
-        qs = (qs0, qs1)
-        dqs = (dqs0, dqs1)
-        # ---- slave station
-        for release_ns, seq in line_m2s.pop_due_entries(t_ns):
-            m2s_deliv.append((release_ns, seq))
-            ss, reason = slave_receive(sp, ss, commands[seq], t_ns)
-            if not reason:
-                playout_s.push(seq, commands[seq], t_ns)
-        due = playout_s.pop_due(t_ns)
-        if due is not None:
-            ss = slave_apply(ss, due, t_ns)
-        ss, so = slave_step(sp, ss, t_ns, qs, dqs)
-        feedback.append((so.cmd_seq, qs, dqs))
-        res = draw_detailed(s2m, ch_s2m, t_ns, rng_s2m)
-        ch_s2m = res.state
-        s2m_delay.append(-1 if res.lost else res.delay_ns[0])
-        for release_ns in res.release_ns:
-            line_s2m.push(release_ns, k)
-        # ---- master station
-        for release_ns, seq in line_s2m.pop_due_entries(t_ns):
-            s2m_deliv.append((release_ns, seq))
-            _, fq, fdq = feedback[seq]
-            if check_feedback(ms, SIM_EPOCH, seq, fq, fdq, t_ns):
-                ms = ms._replace(rejected=ms.rejected + 1)
-            else:
-                playout_m.push(seq, seq, t_ns)
-        due = playout_m.pop_due(t_ns)
-        if due is not None:
-            echo, fq, fdq = feedback[due]
-            ms, _ = master_receive(ms, SIM_EPOCH, due, echo, fq, fdq, t_ns)
-        # operator hand on the master handle (force sensed, see common.core)
-        x0, x1, j11, j12, j21, j22 = handle_m(qm0, qm1)
-        xr0, xr1 = x_ref_all[k if k < n_ref else n_ref - 1]
-        vr0, vr1 = dx_ref_all[k if k < n_ref else n_ref - 1]
-        fh0 = k_h * (xr0 - x0) + b_h * (vr0 - j11 * dqm0 - j12 * dqm1)
-        fh1 = k_h * (xr1 - x1) + b_h * (vr1 - j21 * dqm0 - j22 * dqm1)
-        tau_hand = (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1)
-        ms, mo = master_step(mp, ms, (qm0, qm1), (dqm0, dqm1), tau_hand)
-        c = mo.control
-        commands.append(
-            AppliedCommand(SIM_EPOCH, k, t_ns, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags)
-        )
-        res = draw_detailed(m2s, ch_m2s, t_ns, rng_m2s)
-        ch_m2s = res.state
-        m2s_delay.append(-1 if res.lost else res.delay_ns[0])
-        for release_ns in res.release_ns:
-            line_m2s.push(release_ns, k)
-        # ---- records
-        m_rows.append((qm0, qm1, dqm0, dqm1, fh0, fh1, ms.fb_seq))
-        m_pd.append(ms.p_d)
-        m_out.append(mo)
-        s_rows.append((qs0, qs1, dqs0, dqs1))
-        s_out.append(so)
-        # ---- plants, inputs held over the period
-        tm0, tm1 = mo.tau_motor
-        if disturb_m:
-            d = dist_m.at(k * dt)
-            tm0, tm1 = tm0 + d[0], tm1 + d[1]
-        ts0, ts1 = so.tau
-        if disturb_s:
-            d = dist_s.at(k * dt)
-            ts0, ts1 = ts0 + d[0], ts1 + d[1]
-        try:
-            qm0, qm1, dqm0, dqm1 = step_m(qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt)
-            qs0, qs1, dqs0, dqs1 = step_s(qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt)
-        except UserError:  # the linkage reached a singularity: the run has diverged
-            diverged = True
-            break
-        err = abs(qs0 - qm0) + abs(qs1 - qm1)
-        if not (isfinite(err) and err < DIVERGED_RAD):
-            diverged = True
-            break
+    # The loop creates no reference cycles: the collector would only walk the heap.
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        k = 0
+        for k in range(n):
+            t_ns = k * dt_ns
+            qs = (qs0, qs1)
+            dqs = (dqs0, dqs1)
+            # ---- slave station
+            for release_ns, cmd in line_m2s.pop_due_entries(t_ns):
+                m2s_deliv.extend((release_ns, cmd.seq))
+                ss, reason = slave_receive(sp, ss, cmd, t_ns)
+                if not reason:
+                    playout_s.push(cmd.seq, cmd, t_ns)
+            due = playout_s.pop_due(t_ns)
+            if due is not None:
+                ss = slave_apply(ss, due, t_ns)
+            ss, so = slave_step(sp, ss, t_ns, qs, dqs)
+            fb = (k, so.cmd_seq, qs, dqs)  # seq, echo, q, dq
+            res = draw_detailed(s2m, ch_s2m, t_ns, rng_s2m)
+            ch_s2m = res.state
+            s2m_delay.append(-1 if res.lost else res.delay_ns[0])
+            for release_ns in res.release_ns:
+                line_s2m.push(release_ns, fb)
+            # ---- master station
+            for release_ns, fb in line_s2m.pop_due_entries(t_ns):
+                seq, _, fq, fdq = fb
+                s2m_deliv.extend((release_ns, seq))
+                if check_feedback(ms, SIM_EPOCH, seq, fq, fdq, t_ns):
+                    ms = ms._replace(rejected=ms.rejected + 1)
+                else:
+                    playout_m.push(seq, fb, t_ns)
+            due = playout_m.pop_due(t_ns)
+            if due is not None:
+                seq, echo, fq, fdq = due
+                ms, _ = master_receive(ms, SIM_EPOCH, seq, echo, fq, fdq, t_ns)
+            # operator hand on the master handle (force sensed, see common.core)
+            x0, x1, j11, j12, j21, j22 = handle_m(qm0, qm1)
+            xr0, xr1 = x_ref_all[k if k < n_ref else n_ref - 1]
+            vr0, vr1 = dx_ref_all[k if k < n_ref else n_ref - 1]
+            fh0 = k_h * (xr0 - x0) + b_h * (vr0 - j11 * dqm0 - j12 * dqm1)
+            fh1 = k_h * (xr1 - x1) + b_h * (vr1 - j21 * dqm0 - j22 * dqm1)
+            tau_hand = (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1)
+            ms, mo = master_step(mp, ms, (qm0, qm1), (dqm0, dqm1), tau_hand)
+            c = mo.control
+            cmd = AppliedCommand(SIM_EPOCH, k, t_ns, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags)
+            last_flags = c.flags
+            res = draw_detailed(m2s, ch_m2s, t_ns, rng_m2s)
+            ch_m2s = res.state
+            m2s_delay.append(-1 if res.lost else res.delay_ns[0])
+            for release_ns in res.release_ns:
+                line_m2s.push(release_ns, cmd)
+            # ---- records (MASTER_COLUMNS, SLAVE_COLUMNS)
+            m_buf.extend((qm0, qm1, dqm0, dqm1, fh0, fh1, ms.fb_seq))
+            m_buf.extend(c.p_est + c.w_est + ms.p_d + mo.tau_motor + mo.tau_dis_hat)
+            m_buf.extend(c.tau + c.q_ref + c.kp + c.kd)
+            s_buf.extend((qs0, qs1, dqs0, dqs1, so.cmd_seq, so.flags))
+            s_buf.extend(so.tau + so.tau_dis_hat)
+            # ---- plants, inputs held over the period
+            tm0, tm1 = mo.tau_motor
+            if disturb_m:
+                d = dist_m.at(k * dt)
+                tm0, tm1 = tm0 + d[0], tm1 + d[1]
+            ts0, ts1 = so.tau
+            if disturb_s:
+                d = dist_s.at(k * dt)
+                ts0, ts1 = ts0 + d[0], ts1 + d[1]
+            try:
+                qm0, qm1, dqm0, dqm1 = step_m(qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt)
+                qs0, qs1, dqs0, dqs1 = step_s(qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt)
+            except UserError:  # the linkage reached a singularity: the run has diverged
+                diverged = True
+                break
+            err = abs(qs0 - qm0) + abs(qs1 - qm1)
+            if not (isfinite(err) and err < DIVERGED_RAD):
+                diverged = True
+                break
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     n_done = k + 1
     idx_ref = np.minimum(np.arange(n_done), n_ref - 1)
-    mr = np.array(m_rows, dtype=float).reshape(-1, 7)
-    sr = np.array(s_rows, dtype=float).reshape(-1, 4)
-    q_m_arr, q_s_arr = mr[:, 0:2], sr[:, 0:2]
-    ctrl = [o.control for o in m_out]
+    mr = np.frombuffer(m_buf, dtype=float).reshape(-1, len(MASTER_COLUMNS))[:n_done]
+    sr = np.frombuffer(s_buf, dtype=float).reshape(-1, len(SLAVE_COLUMNS))[:n_done]
 
-    def pairs(values: list[Any]) -> np.ndarray:
-        return np.array(values, dtype=float).reshape(-1, 2)
+    def m_col(name: str) -> np.ndarray:
+        i = MASTER_COLUMNS.index(name)
+        return mr[:, i : i + 2].copy()
 
+    def s_col(name: str) -> np.ndarray:
+        i = SLAVE_COLUMNS.index(name)
+        return sr[:, i : i + 2].copy()
+
+    q_m_arr, q_s_arr = m_col("q_m"), s_col("q_s")
     log = SimLog(
         dt_s=dt,
         n=n_done,
         t_s=np.arange(n_done) * dt,
         q_m=q_m_arr,
-        dq_m=mr[:, 2:4],
+        dq_m=m_col("dq_m"),
         x_m=master_robot.forward_kinematics_batch(q_m_arr),
         q_ref=reference.q_rad[idx_ref],
         x_ref=reference.x_m[idx_ref],
-        u=pairs([c.tau for c in ctrl]),
-        cmd_q_ref=pairs([c.q_ref for c in ctrl]),
-        cmd_kp=pairs([c.kp for c in ctrl]),
-        cmd_kd=pairs([c.kd for c in ctrl]),
-        cmd_flags=ctrl[-1].flags if ctrl else 0,
-        p_est=pairs([c.p_est for c in ctrl]),
-        w_est=pairs([c.w_est for c in ctrl]),
-        p_d=pairs(m_pd),
-        tau_m=pairs([o.tau_motor for o in m_out]),
-        tau_dis_m=pairs([o.tau_dis_hat for o in m_out]),
-        f_hand=mr[:, 4:6],
-        fb_seq=mr[:, 6].astype(np.int64),
+        u=m_col("u"),
+        cmd_q_ref=m_col("cmd_q_ref"),
+        cmd_kp=m_col("cmd_kp"),
+        cmd_kd=m_col("cmd_kd"),
+        cmd_flags=last_flags,
+        p_est=m_col("p_est"),
+        w_est=m_col("w_est"),
+        p_d=m_col("p_d"),
+        tau_m=m_col("tau_m"),
+        tau_dis_m=m_col("tau_dis_m"),
+        f_hand=m_col("f_hand"),
+        fb_seq=mr[:, MASTER_COLUMNS.index("fb_seq")].astype(np.int64),
         q_s=q_s_arr,
-        dq_s=sr[:, 2:4],
+        dq_s=s_col("dq_s"),
         x_s=slave_robot.forward_kinematics_batch(q_s_arr),
-        tau_s=pairs([o.tau for o in s_out]),
-        tau_dis_s=pairs([o.tau_dis_hat for o in s_out]),
-        cmd_seq=np.array([o.cmd_seq for o in s_out], dtype=np.int64),
-        fb_flags=np.array([o.flags for o in s_out], dtype=np.int64),
+        tau_s=s_col("tau_s"),
+        tau_dis_s=s_col("tau_dis_s"),
+        cmd_seq=sr[:, SLAVE_COLUMNS.index("cmd_seq")].astype(np.int64),
+        fb_flags=sr[:, SLAVE_COLUMNS.index("fb_flags")].astype(np.int64),
         m2s_delivered=np.array(m2s_deliv, dtype=np.int64).reshape(-1, 2),
         s2m_delivered=np.array(s2m_deliv, dtype=np.int64).reshape(-1, 2),
         m2s_delay_ns=np.array(m2s_delay, dtype=np.int64),

@@ -114,6 +114,7 @@ def smo_init(p0: Pair, w0: Pair = (0.0, 0.0)) -> SmoState:
 
 
 def _switch(sigma: float, phi: float) -> float:
+    s: float
     if phi <= 0.0:
         return 1.0 if sigma > 0.0 else (-1.0 if sigma < 0.0 else 0.0)
     s = sigma / phi
@@ -137,29 +138,35 @@ def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) 
     Returns:
         The next state.
     """
-    C = params.slope_c
-    dt = params.dt_s
-    half = 0.5 * dt
-    phi = params.boundary_layer
-    sgn = params.switching_sign
-    out = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    # Annotated locals are C doubles when the module is compiled (setup.py).
+    C: float = params.slope_c
+    dt: float = params.dt_s
+    half: float = 0.5 * dt
+    phi: float = params.boundary_layer
+    sgn: float = params.switching_sign
+    p_hat_new = [0.0, 0.0]
+    eta_new = [0.0, 0.0]
+    p_e_new = [0.0, 0.0]
+    w_e_new = [0.0, 0.0]
     for i in (0, 1):
-        eta = state.eta[i]
-        p_hat = state.p_hat[i] + half * w_d[i]  # complete the trapezoid: p^_k
-        sigma = -eta + C * (p_d[i] - p_hat)  # (19)-(21): e = p_d - p^, de/dt = -eta
+        eta: float = state.eta[i]
+        wd: float = w_d[i]
+        p_hat: float = state.p_hat[i] + half * wd  # complete the trapezoid: p^_k
+        sigma: float = -eta + C * (p_d[i] - p_hat)  # (19)-(21): e = p_d - p^, de/dt = -eta
+        gain: float = params.K[i] / params.J[i]
         # eta' = -C eta + s (K/J) sgn(sigma)   (from (16), (24), (25))
-        out[1][i] = eta + dt * (-C * eta + sgn * (params.K[i] / params.J[i]) * _switch(sigma, phi))
-        out[0][i] = p_hat + dt * eta + half * w_d[i]  # (15), w^ = w_d + eta
+        eta_new[i] = eta + dt * (-C * eta + sgn * gain * _switch(sigma, phi))
+        p_hat_new[i] = p_hat + dt * eta + half * wd  # (15), w^ = w_d + eta
         # (26): J w_e' = -b w_e + u + J C eta, exact ZOH
-        v = u[i] + params.J[i] * C * eta
-        w_e = state.w_e[i]
-        out[2][i] = state.p_e[i] + params.gamma[i] * w_e + params.delta[i] * v
-        out[3][i] = params.alpha[i] * w_e + params.beta[i] * v
+        v: float = u[i] + params.J[i] * C * eta
+        w_e: float = state.w_e[i]
+        p_e_new[i] = state.p_e[i] + params.gamma[i] * w_e + params.delta[i] * v
+        w_e_new[i] = params.alpha[i] * w_e + params.beta[i] * v
     return SmoState(
-        p_hat=(out[0][0], out[0][1]),
-        eta=(out[1][0], out[1][1]),
-        p_e=(out[2][0], out[2][1]),
-        w_e=(out[3][0], out[3][1]),
+        (p_hat_new[0], p_hat_new[1]),
+        (eta_new[0], eta_new[1]),
+        (p_e_new[0], p_e_new[1]),
+        (w_e_new[0], w_e_new[1]),
     )
 
 
