@@ -2,7 +2,9 @@
 
 Prints one row per (robot, method): real-time factor of the closed loop alone (CPU time of
 ``common.sim.run``), and with the MCAP export that ``teleop-sim --mcap`` adds. Ratios in
-one run are what to compare; absolute figures depend on the machine.
+one run are what to compare; absolute figures depend on the machine. The first line says
+whether the hot modules run compiled (setup.py) or as their sources; run it again with
+``TELEOP_PURE_PYTHON=1`` for the other.
 
     python benchmarks/bench_sim.py [--duration-s 10] [--robots pantograph,scara]
 """
@@ -12,6 +14,7 @@ import os
 import tempfile
 import time
 
+from common.accel import build_mode
 from common.channel import parse_profile_argument
 from common.config import METHODS, resolve
 from common.sim import run
@@ -26,6 +29,7 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=2, help="best of N")
     args = p.parse_args()
     m2s, s2m = parse_profile_argument("gaussian:0.5,0.025")
+    print(f"hot path: {build_mode()}")
     print(f"{'robot':11s} {'method':7s} {'loop x':>8s} {'us/step':>8s} {'+mcap x':>8s}")
     for robot in args.robots.split(","):
         for method in args.methods.split(","):

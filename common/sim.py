@@ -252,11 +252,15 @@ def run(
             for release_ns in res.release_ns:
                 line_m2s.push(release_ns, cmd)
             # ---- records (MASTER_COLUMNS, SLAVE_COLUMNS)
-            m_buf.extend((qm0, qm1, dqm0, dqm1, fh0, fh1, ms.fb_seq))
-            m_buf.extend(c.p_est + c.w_est + ms.p_d + mo.tau_motor + mo.tau_dis_hat)
-            m_buf.extend(c.tau + c.q_ref + c.kp + c.kd)
-            s_buf.extend((qs0, qs1, dqs0, dqs1, so.cmd_seq, so.flags))
-            s_buf.extend(so.tau + so.tau_dis_hat)
+            pe, we, pd, tm, td = c.p_est, c.w_est, ms.p_d, mo.tau_motor, mo.tau_dis_hat
+            u, qr, kp, kd = c.tau, c.q_ref, c.kp, c.kd
+            m_buf.extend(
+                (qm0, qm1, dqm0, dqm1, fh0, fh1, ms.fb_seq, pe[0], pe[1], we[0], we[1])
+                + (pd[0], pd[1], tm[0], tm[1], td[0], td[1], u[0], u[1], qr[0], qr[1])
+                + (kp[0], kp[1], kd[0], kd[1])
+            )
+            st, sd = so.tau, so.tau_dis_hat
+            s_buf.extend((qs0, qs1, dqs0, dqs1, so.cmd_seq, so.flags, st[0], st[1], sd[0], sd[1]))
             # ---- plants, inputs held over the period
             tm0, tm1 = mo.tau_motor
             if disturb_m:

@@ -1,0 +1,119 @@
+"""Which hot-path modules run compiled, and the fallback to their sources.
+
+``setup.py`` compiles :data:`COMPILED_MODULES` with Cython when it can (same source files,
+same results). Python imports an extension module in preference to the ``.py`` beside it,
+so an out-of-date extension would silently run old code after an edit or a ``git pull``.
+The build records the SHA-256 of every source it compiled (:data:`BUILT_SOURCES_FILE`
+beside the extensions). :func:`install` (called by ``common/__init__.py``) puts a finder
+in front that loads the source instead, with a warning, when the source no longer matches
+that record, and always when the environment variable ``TELEOP_PURE_PYTHON`` is set (a
+non-empty value). Standard library only: the build imports this module.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import json
+import os
+import sys
+import warnings
+from types import ModuleType
+
+# Compiled in this order; the simulator loop calls all of them every period.
+COMPILED_MODULES = (
+    "common.robots",
+    "common.dob",
+    "common.smo",
+    "common.controllers",
+    "common.core",
+    "common.channel",
+    "common.sim",
+)
+PURE_ENV = "TELEOP_PURE_PYTHON"
+# Written by setup.py next to the extensions: {module: sha256 of the compiled source}.
+BUILT_SOURCES_FILE = "_compiled_sources.json"
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _paths(name: str) -> tuple[str, list[str]]:
+    """Source path and existing extension paths of a module of this package."""
+    stem = os.path.join(_HERE, name.rsplit(".", 1)[1])
+    exts = [stem + s for s in importlib.machinery.EXTENSION_SUFFIXES if os.path.exists(stem + s)]
+    return stem + ".py", exts
+
+
+@functools.cache
+def _built_digests() -> dict[str, str]:
+    try:
+        with open(os.path.join(_HERE, BUILT_SOURCES_FILE)) as f:
+            return dict(json.load(f))
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def _is_stale(name: str, src: str) -> bool:
+    """Whether the extension of ``name`` was compiled from another version of ``src``."""
+    with open(src, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest() != _built_digests().get(name)
+
+
+def stale_extensions() -> list[str]:
+    """Modules with an extension compiled from another version of their source."""
+    out = []
+    for name in COMPILED_MODULES:
+        src, exts = _paths(name)
+        if exts and os.path.exists(src) and _is_stale(name, src):
+            out.append(name)
+    return out
+
+
+class _SourceWhenStale(importlib.abc.MetaPathFinder):
+    """Loads the ``.py`` of a hot module when its extension must not be used."""
+
+    def find_spec(
+        self, fullname: str, path: object = None, target: ModuleType | None = None
+    ) -> importlib.machinery.ModuleSpec | None:
+        if fullname not in COMPILED_MODULES:
+            return None
+        src, exts = _paths(fullname)
+        if not exts or not os.path.exists(src):
+            return None  # nothing compiled (or no source): the normal finders decide
+        if not os.environ.get(PURE_ENV):
+            if not _is_stale(fullname, src):
+                return None  # compiled from this very source: the extension is used
+            warnings.warn(
+                f"{fullname}: compiled from another version of its source, running the "
+                "source (pip install -e . compiles it again)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return importlib.util.spec_from_file_location(fullname, src)
+
+
+def install() -> None:
+    """Put the stale-extension finder first on ``sys.meta_path`` (idempotent)."""
+    if not any(isinstance(f, _SourceWhenStale) for f in sys.meta_path):
+        sys.meta_path.insert(0, _SourceWhenStale())
+
+
+def compiled_modules() -> dict[str, bool]:
+    """For each hot module, whether the loaded (or next loaded) one is compiled."""
+    out = {}
+    for name in COMPILED_MODULES:
+        module = sys.modules.get(name)
+        if module is None:
+            module = importlib.import_module(name)
+        out[name] = not (module.__file__ or "").endswith(".py")
+    return out
+
+
+def build_mode() -> str:
+    """``compiled``, ``pure`` or ``partly compiled``: how the hot path runs."""
+    flags = set(compiled_modules().values())
+    if flags == {True}:
+        return "compiled"
+    return "pure" if flags == {False} else "partly compiled"

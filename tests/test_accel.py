@@ -1,0 +1,108 @@
+"""The compiled hot path (setup.py, common.accel): same results as the sources, safe fallback.
+
+These tests need the Cython build (``pip install -e .`` with a C compiler); on a pure Python
+install they are skipped with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common import accel
+
+ROOT = Path(__file__).resolve().parents[1]
+compiled = pytest.mark.skipif(
+    accel.build_mode() != "compiled",
+    reason=f"hot modules not compiled ({accel.build_mode()}): pip install -e . with a C compiler",
+)
+
+
+def _sim(tmp: Path, name: str, args: list[str], env: dict[str, str]) -> tuple[dict, bytes]:
+    summary, log = tmp / f"{name}.json", tmp / f"{name}.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", *args, "--summary", str(summary), "--mcap", str(log)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(summary.read_text())
+    for wall_clock_key in ("wall_s", "realtime_factor"):
+        out.pop(wall_clock_key)
+    return out, log.read_bytes()
+
+
+def _mode(env: dict[str, str]) -> dict[str, bool]:
+    code = "import json; from common import accel; print(json.dumps(accel.compiled_modules()))"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+@compiled
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--robot", "pantograph", "--method", "smo-dc", "--duration-s", "3"],
+        ["--robot", "scara", "--method", "cdob", "--delay", "ar1:0.2,0.02,0.1", "--seed", "3"],
+    ],
+    ids=["pantograph-smo-dc", "scara-cdob-ar1"],
+)
+def test_compiled_and_pure_runs_are_identical(tmp_path, args):
+    env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
+    if "--duration-s" not in args:
+        args = [*args, "--duration-s", "3"]
+    assert all(_mode(env).values())
+    assert not any(_mode({**env, accel.PURE_ENV: "1"}).values())
+    fast, fast_log = _sim(tmp_path, "compiled", args, env)
+    pure, pure_log = _sim(tmp_path, "pure", args, {**env, accel.PURE_ENV: "1"})
+    assert fast == pure
+    assert fast_log == pure_log  # byte for byte, resolved configuration included
+
+
+@compiled
+def test_extension_built_from_another_source_is_not_used(tmp_path):
+    """After an edit (or a git pull) the source runs, with a warning, until rebuilt."""
+    pkg = tmp_path / "common"
+    shutil.copytree(ROOT / "common", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    src = pkg / "dob.py"
+    src.write_text(src.read_text() + "\nEDITED_AFTER_BUILD = True\n")
+    env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
+    env["PYTHONPATH"] = str(tmp_path)
+    code = (
+        "import json, warnings\n"
+        "warnings.simplefilter('always')\n"
+        "import common.dob, common.smo\n"
+        "from common import accel\n"
+        "print(json.dumps([common.dob.__file__, getattr(common.dob, 'EDITED_AFTER_BUILD', 0),"
+        " accel.compiled_modules(), accel.stale_extensions()]))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr
+    dob_file, edited, modes, stale = json.loads(proc.stdout)
+    assert dob_file == str(src)
+    assert edited is True
+    assert modes["common.dob"] is False
+    assert modes["common.smo"] is True  # the others stay compiled
+    assert stale == ["common.dob"]
+    assert "common.dob: compiled from another version of its source" in proc.stderr
+    # without the build's record nothing compiled is trusted
+    (pkg / accel.BUILT_SOURCES_FILE).unlink()
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert not any(json.loads(proc.stdout)[2].values())
