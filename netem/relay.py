@@ -22,8 +22,8 @@ Threads (``../shared/reference/netem.md`` Sec. 8):
   and are counted (``oversize``); forwarding a 1 MiB payload would hold a station's link
   for milliseconds and delay the real traffic queued behind it.
 * Rate limit (``--max-rate-hz``): per stream (pair and direction) the relay estimates
-  the arrival rate (last 0.1 s window, or the current one if higher) and, above the
-  limit, sheds each arriving message at random with probability ``1 - limit / rate``
+  the arrival rate (last 0.2 s window, or the current one, counted over at least 0.1 s, if
+  higher) and, above the limit, sheds each arriving message at random with probability ``1 - limit / rate``
   before the delay draw, so the stream keeps about ``limit`` messages/s. Random, not a
   token bucket: a token bucket shed the master's 1 kHz commands *every* time for over
   0.2 s when their phase locked onto a 10 kHz flood's bursts (the slave's watchdog
@@ -108,12 +108,15 @@ _DIRECTION_CODE = {"m2s": DIRECTION_M2S, "s2m": DIRECTION_S2M}
 # Messages the recorder thread writes per GIL hold (~5 us each). [-]
 RECORDER_BATCH = 8
 # Rate limit per stream: 3x the stations' 1 kHz [messages/s]; arrival-rate window [ns];
-# shortest span a rate is estimated over [ns]: a catch-up burst of 150 at once is no flood.
+# shortest span a rate is estimated over [ns]. A 1 kHz stream that catches up after a stall
+# of S ms brings at most 100 + S messages into 100 ms: stalls up to 200 ms are no flood (a
+# demo run shed 23 commands after a 143 ms stall with 50 ms); a 10 kHz flood is caught
+# after about 30 ms.
 DEFAULT_MAX_RATE_HZ = 3000.0
 # Larger payloads are not forwarded (teleop messages are at most a few hundred bytes). [B]
 DEFAULT_MAX_PAYLOAD_BYTES = 4096
-_RATE_WINDOW_NS = 100_000_000
-_RATE_MIN_SPAN_NS = 50_000_000
+_RATE_WINDOW_NS = 200_000_000
+_RATE_MIN_SPAN_NS = 100_000_000
 # Link lease of the relay and the stations [ms] (zenoh's default, for comparison).
 LEASE_MS = 1000
 _ZENOH_DEFAULT_LEASE_MS = 10_000

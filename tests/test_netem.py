@@ -444,3 +444,38 @@ def test_release_thread_does_not_busy_wait():
     finally:
         r.stop()
     assert not r._thread.is_alive()
+
+
+def _stream():
+    from common.channel import ChannelProfile, ChannelRngs
+    from netem.relay import Stream
+
+    return Stream("p", "m2s", "k", ChannelRngs.from_seed(0, "m2s"), ChannelProfile())
+
+
+def test_rate_limit_spares_catch_up_after_a_stall_and_sheds_a_flood():
+    from netem.relay import DEFAULT_MAX_RATE_HZ, _shed
+
+    limit = DEFAULT_MAX_RATE_HZ * 1e-9
+    ms = 1_000_000
+    # a 1 kHz stream whose sender (or the relay) stalls 200 ms every second, then catches up
+    stream, t, shed = _stream(), 0, 0
+    stream.window_ns = 0
+    for second in range(5):
+        for k in range(800):
+            t = (second * 1000 + k) * ms
+            shed += _shed(stream, t, limit)
+        burst_at = (second * 1000 + 1000) * ms
+        shed += sum(_shed(stream, burst_at + i * 1000, limit) for i in range(200))
+    assert shed == 0
+    # a 10 kHz flood on top of the 1 kHz stream: caught within 40 ms, then about
+    # 1 - 3 kHz / 11 kHz of the arrivals are shed
+    stream, decisions = _stream(), []
+    start = 10_000 * ms
+    stream.window_ns = start
+    for i in range(11_000):  # one second
+        decisions.append(_shed(stream, start + i * 1_000_000_000 // 11_000, limit))
+    first = decisions.index(True)
+    assert first < 40 * 11  # arrivals in the first 40 ms
+    kept = decisions[5_500:].count(False) / len(decisions[5_500:])
+    assert kept == pytest.approx(3 / 11, abs=0.03)
