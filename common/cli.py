@@ -158,6 +158,7 @@ def _check_output(path: str | None, what: str) -> None:
 
 def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     """Resolve the configuration and profiles of parsed flags, run, and summarize."""
+    from common.accel import build_mode  # noqa: PLC0415
     from common.sim import run  # noqa: PLC0415
     from common.simlog import summarize  # noqa: PLC0415
 
@@ -172,7 +173,10 @@ def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     )
     m2s, s2m = resolve_profiles(args)
     result = run(config, m2s, s2m)
-    return result, summarize(result)
+    summary = summarize(result)
+    # How the loop ran (common.accel), beside realtime_factor; not part of the log.
+    summary["hot_path"] = build_mode()
+    return result, summary
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -23,8 +23,9 @@ Threads (``../shared/reference/netem.md`` Sec. 8):
   for milliseconds and delay the real traffic queued behind it.
 * Rate limit (``--max-rate-hz``): per stream (pair and direction) the relay estimates
   the arrival rate (last 0.2 s window, or the current one, counted over at least 0.1 s, if
-  higher) and, above the limit, sheds each arriving message at random with probability ``1 - limit / rate``
-  before the delay draw, so the stream keeps about ``limit`` messages/s. Random, not a
+  higher) and, above the limit, sheds each arriving message at random with probability
+  ``1 - limit / rate`` before the delay draw, so the stream keeps about ``limit``
+  messages/s. Random, not a
   token bucket: a token bucket shed the master's 1 kHz commands *every* time for over
   0.2 s when their phase locked onto a 10 kHz flood's bursts (the slave's watchdog
   fired); at random each of the master's commands passes with ``limit / rate``

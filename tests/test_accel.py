@@ -67,6 +67,7 @@ def test_compiled_and_pure_runs_are_identical(tmp_path, args):
     assert not any(_mode({**env, accel.PURE_ENV: "1"}).values())
     fast, fast_log = _sim(tmp_path, "compiled", args, env)
     pure, pure_log = _sim(tmp_path, "pure", args, {**env, accel.PURE_ENV: "1"})
+    assert (fast.pop("hot_path"), pure.pop("hot_path")) == ("compiled", "pure")
     assert fast == pure
     assert fast_log == pure_log  # byte for byte, resolved configuration included
 

@@ -17,7 +17,7 @@ from common.logread import decode_record, iter_records
 from common.messages import keys
 from common.replay_cli import main
 
-SIM_ONLY_WALL = {"wall_s", "realtime_factor"}  # wall clock of the simulator: not in the log
+SIM_ONLY_WALL = {"wall_s", "realtime_factor", "hot_path"}  # how the simulator ran: not logged
 
 
 @pytest.fixture(scope="module")

@@ -83,6 +83,7 @@ def test_same_seed_same_summary_and_bytes(tmp_path):
     for s in (s1, s2):
         s.pop("wall_s")
         s.pop("realtime_factor")
+        assert s.pop("hot_path") in ("compiled", "pure", "partly compiled")
     assert s1 == s2
     assert (tmp_path / "r1.mcap").read_bytes() == (tmp_path / "r2.mcap").read_bytes()
     other = _summary("smo", ["reference.draw_s=3", "reference.hold_s=1"], seed=1)
