@@ -294,7 +294,7 @@ def test_hostile_flood_on_both_keys(tmp_path):
     t0 = time.monotonic()
     try:
         # BLOCK republishers: with zenoh's DROP a 1-2 ms stall of the relay under the flood
-        # dropped up to 13 consecutive legitimate commands on their way to the slave (never
+        # dropped up to 12 consecutive legitimate commands on their way to the slave (never
         # recorded there, relay lost=0), and smo's open-loop prediction drifted 3-170 mrad in
         # about half of the runs. That is transport loss (smo-dc is the method for it), not
         # the hostile-input handling this test is about.
