@@ -1023,7 +1023,7 @@ class Pantograph(Robot):
     def _core(
         self, q1: float, q2: float, dq1: float, dq2: float, fx: float, fy: float
     ) -> tuple[float, float, float, float, float]:
-        # Declared floats: C doubles when compiled (setup.py), plain hints otherwise.
+        # Annotated locals are C doubles when the module is compiled (setup.py).
         a1: float
         a2: float
         a3: float
