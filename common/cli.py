@@ -9,13 +9,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
 from common.channel import parse_profile_argument
+from common.cliargs import nonneg_int, positive_float
 from common.config import METHODS, REFERENCES, ROBOTS, resolve
 from common.errors import UserError
 from common.metrics import SUMMARY_KEYS
@@ -94,38 +94,6 @@ def guarded(prog: str, body: Callable[[], int]) -> int:
         return 1
 
 
-def positive_float(text: str) -> float:
-    """Argparse type: a finite number > 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
-
-
-def nonneg_float(text: str) -> float:
-    """Argparse type: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
-
-
 def _sim_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="teleop-sim",
@@ -136,7 +104,7 @@ def _sim_parser() -> ArgumentParser:
     p.add_argument("--method", choices=METHODS, help="default smo (the paper)")
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
     add_delay_arguments(p)
-    p.add_argument("--seed", type=_seed, help="random seed of the channel (default 0)")
+    p.add_argument("--seed", type=nonneg_int, help="random seed of the channel (default 0)")
     p.add_argument(
         "--duration-s", type=positive_float, help="simulated time (default: reference + hold)"
     )
@@ -237,7 +205,7 @@ def _compare_parser() -> ArgumentParser:
     p.add_argument("--methods", default=",".join(COMPARE_METHODS), help="comma-separated")
     p.add_argument("--reference", choices=REFERENCES, default="five")
     add_delay_arguments(p)
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument(
         "--jobs",

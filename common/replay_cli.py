@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from common.cli import ArgumentParser, guarded, nonneg_float, positive_float
+from common.cli import ArgumentParser, guarded
+from common.cliargs import nonneg_float, positive_float
 from common.errors import UserError
 from common.logread import Record, decode_record, iter_records, read_metadata
 from common.messages import MessageError

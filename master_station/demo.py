@@ -28,13 +28,14 @@ from typing import Any
 import numpy as np
 
 from common.channel import DEFAULT_SPEC, parse_profile_argument
+from common.cliargs import UserErrorParser, nonneg_float
 from common.config import METHODS, REFERENCES, resolve
 from common.errors import UserError
 from common.logread import decode_record, iter_records
 from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe, tracking_metrics
 from netem.relay import DEFAULT_LISTEN, validate_endpoint
-from slave_station.runtime import TOLERANCE_NS, StationParser, nonneg_float
+from slave_station.runtime import TOLERANCE_NS
 
 NAME = "teleop-demo"
 STOP_TIMEOUT_S = 10.0
@@ -42,7 +43,7 @@ STOP_TIMEOUT_S = 10.0
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser of ``teleop-demo``."""
-    p = StationParser(prog=NAME, description="Relay, slave and master on loopback, one run.")
+    p = UserErrorParser(prog=NAME, description="Relay, slave and master on loopback, one run.")
     p.add_argument("--out", required=True, help="run folder (logs, summary.json)")
     p.add_argument("--duration-s", type=nonneg_float, help="run length [s] (default reference)")
     p.add_argument("--delay", default=DEFAULT_SPEC, help="profile SPEC or FILE.toml")

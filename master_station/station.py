@@ -38,6 +38,7 @@ import numpy as np
 import zenoh
 
 from common.channel import DEFAULT_SPEC, format_spec, parse_profile_argument
+from common.cliargs import UserErrorParser, nonneg_float
 from common.config import METHODS, REFERENCES, Config, resolve, to_dict
 from common.core import (
     PlayoutBuffer,
@@ -69,11 +70,9 @@ from slave_station.runtime import (
     RECORDER_BATCH,
     DeadlineLoop,
     Sender,
-    StationParser,
     add_station_arguments,
     client_config,
     declare_station_io,
-    nonneg_float,
     open_session,
     random_epoch,
     set_realtime,
@@ -85,9 +84,9 @@ from slave_station.runtime import (
 NAME = "teleop-master"
 
 
-def build_parser() -> StationParser:
+def build_parser() -> UserErrorParser:
     """Parser of ``teleop-master``."""
-    p = StationParser(prog=NAME, description="Simulated master station (Zenoh client).")
+    p = UserErrorParser(prog=NAME, description="Simulated master station (Zenoh client).")
     add_station_arguments(p)
     p.add_argument("--method", choices=METHODS, help="controller (default: config, smo)")
     p.add_argument("--reference", choices=REFERENCES, help="operator reference (default five)")

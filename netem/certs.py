@@ -39,8 +39,9 @@ import secrets
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import Any
 
+from common.cliargs import UserErrorParser
 from common.errors import UserError
 
 RELAY_NAME = "relay"
@@ -313,14 +314,9 @@ def create_pki(
     return PkiFiles(ca_cert=ca_path(out), ca_key=key_path(out, "ca"), identities=identities)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise UserError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Parser of ``teleop-certs``."""
-    p = _Parser(
+    p = UserErrorParser(
         prog="teleop-certs",
         description="Create a CA, the relay's TLS certificate and one client certificate "
         "per station (CN = role) for teleop's mutual TLS.",

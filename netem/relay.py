@@ -76,7 +76,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NoReturn
+from typing import Any
 
 import zenoh
 
@@ -93,6 +93,13 @@ from common.channel import (
     format_spec,
     parse_profile_argument,
     profile_from_dict,
+)
+from common.cliargs import (
+    UserErrorParser,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
 )
 from common.errors import UserError
 from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, topics, validate_pair
@@ -748,53 +755,9 @@ def _no_nan(obj: Any) -> Any:
 # --------------------------------------------------------------------------- CLI
 
 
-class _Parser(argparse.ArgumentParser):
-    """ArgumentParser whose errors are one line: ``error: ...`` and exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        raise UserError(message)
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = _nonneg_int(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("expected a positive integer, got 0")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Parser of ``teleop-netem`` (run mode)."""
-    p = _Parser(
+    p = UserErrorParser(
         prog="teleop-netem",
         description="Zenoh router that delays teleop traffic per direction "
         "(subcommand 'set' changes a running relay's profile).",
@@ -807,18 +770,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--delay-m2s", help="master->slave profile (SPEC or FILE.toml)")
     p.add_argument("--delay-s2m", help="slave->master profile (SPEC or FILE.toml)")
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="run seed (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="run seed (default 0)")
     p.add_argument("--pair", action="append", default=[], help="station pair to serve (repeatable)")
     p.add_argument("--record", help="MCAP file recording all traffic and relay timing")
     p.add_argument(
         "--capacity",
-        type=_positive_int,
+        type=positive_int,
         default=DEFAULT_CAPACITY,
         help="messages held at most (drop-newest beyond; default %(default)s)",
     )
     p.add_argument(
         "--max-rate-hz",
-        type=_nonneg_float,
+        type=nonneg_float,
         default=DEFAULT_MAX_RATE_HZ,
         help="per-stream intake rate limit [messages/s] (pair and direction); above it "
         "arrivals are shed at random to keep about this rate, and counted; 0 = unlimited "
@@ -826,14 +789,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-payload-bytes",
-        type=_nonneg_int,
+        type=nonneg_int,
         default=DEFAULT_MAX_PAYLOAD_BYTES,
         help="payloads larger than this are not forwarded (counted as oversize); 0 = no "
         "limit (default %(default)s; the largest teleop message is 228 bytes)",
     )
     p.add_argument(
         "--record-queue",
-        type=_positive_int,
+        type=positive_int,
         default=1_000_000,
         help="recorder backlog bound [messages] (default %(default)s)",
     )
@@ -845,13 +808,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--rt-priority",
-        type=_nonneg_int,
+        type=nonneg_int,
         default=0,
         help="SCHED_FIFO priority for the release thread (needs CAP_SYS_NICE; 0 = off)",
     )
     p.add_argument(
         "--switch-interval-s",
-        type=_positive_float,
+        type=positive_float,
         default=0.0005,
         help="Python GIL switch interval [s] (default %(default)s; CPython's is 0.005)",
     )
@@ -868,7 +831,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def build_set_parser() -> argparse.ArgumentParser:
     """Parser of ``teleop-netem set``."""
-    p = _Parser(prog="teleop-netem set", description="Change a running relay's profile.")
+    p = UserErrorParser(prog="teleop-netem set", description="Change a running relay's profile.")
     p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint")
     p.add_argument("--pair", help="only this station pair (default: all pairs)")
     p.add_argument("--direction", choices=("m2s", "s2m", "both"), default="both")

@@ -26,11 +26,12 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 import zenoh
 
+from common.cliargs import positive_float
 from common.errors import UserError
 from common.messages import MessageError
 from netem.relay import DEFAULT_LISTEN, set_timer_slack_ns, validate_endpoint, zenoh_config
@@ -55,36 +56,6 @@ RESCHEDULE_NS = 2_000_000_000
 GIL_SWITCH_S = 0.0001
 # Messages the recorder thread writes per GIL hold (~5 us each). [-]
 RECORDER_BATCH = 8
-
-
-class StationParser(argparse.ArgumentParser):
-    """ArgumentParser whose errors raise :class:`UserError` (one line, exit status 2)."""
-
-    def error(self, message: str) -> NoReturn:
-        """Turn argparse's usage error into a one-line :class:`UserError`."""
-        raise UserError(message)
-
-
-def positive_float(text: str) -> float:
-    """Argparse type: a finite number > 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def nonneg_float(text: str) -> float:
-    """Argparse type: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v >= 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
 
 
 def add_station_arguments(p: argparse.ArgumentParser) -> None:

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common.cliargs import UserErrorParser, nonneg_float
 from common.config import Config, resolve, to_dict
 from common.core import AppliedCommand, PlayoutBuffer, slave_apply, slave_init, slave_receive
 from common.core import slave_step as core_slave_step
@@ -59,11 +60,9 @@ from slave_station.runtime import (
     DeadlineLoop,
     Reporter,
     Sender,
-    StationParser,
     add_station_arguments,
     client_config,
     declare_station_io,
-    nonneg_float,
     open_session,
     random_epoch,
     set_realtime,
@@ -76,9 +75,9 @@ NAME = "teleop-slave"
 log = logging.getLogger(NAME)
 
 
-def build_parser() -> StationParser:
+def build_parser() -> UserErrorParser:
     """Parser of ``teleop-slave``."""
-    p = StationParser(prog=NAME, description="Simulated slave robot station (Zenoh client).")
+    p = UserErrorParser(prog=NAME, description="Simulated slave robot station (Zenoh client).")
     add_station_arguments(p)
     p.add_argument(
         "--duration-s",
