@@ -3,14 +3,14 @@
 Everything else about the package is in ``pyproject.toml``. The modules in
 :data:`common.accel.COMPILED_MODULES` (robot dynamics, observers, controllers, station
 cores, channel, simulator loop) are plain Python; when Cython and a C compiler are present
-they are also compiled to extension modules, which the import system prefers. Same source,
-same results (``-ffp-contract=off`` keeps the floating-point operations those of the
-source), about 1.4x faster (benchmarks/bench_sim.py). Without a compiler the build warns
+they are also compiled to extension modules, which the import system prefers, with the C
+types declared in the ``.pxd`` beside some of them. Same source, same results
+(``-ffp-contract=off`` keeps the floating-point operations those of the source), about
+1.6x faster (benchmarks/bench_sim.py). Without a compiler the build warns
 and the package runs as pure Python; ``TELEOP_PURE_PYTHON=1`` at build time skips the
 compilation, at run time ignores compiled modules (see :mod:`common.accel`).
 """
 
-import hashlib
 import json
 import os
 import sys
@@ -20,11 +20,16 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common.accel import BUILT_SOURCES_FILE, COMPILED_MODULES, PURE_ENV  # noqa: E402
+from common.accel import (  # noqa: E402
+    BUILT_SOURCES_FILE,
+    COMPILED_MODULES,
+    PURE_ENV,
+    source_digest,
+)
 
 
 class BuildExtRecordingSources(build_ext):
-    """``build_ext`` that records the SHA-256 of each source it compiled (common.accel).
+    """``build_ext`` that records the digest of each source it compiled (common.accel).
 
     Only extensions written by this run are recorded; an optional extension that failed to
     build keeps its old record, so a stale binary beside an edited source is not used.
@@ -43,8 +48,7 @@ class BuildExtRecordingSources(build_ext):
                     sources = json.load(f)
             if not (os.path.exists(target) and os.path.getmtime(target) >= started - 1.0):
                 continue  # not written now: failed, or up to date and already recorded
-            with open(ext.name.replace(".", "/") + ".py", "rb") as f:
-                sources[ext.name] = hashlib.sha256(f.read()).hexdigest()
+            sources[ext.name] = source_digest(ext.name.replace(".", "/") + ".py")
             with open(record, "w") as f:
                 json.dump(sources, f, indent=1, sort_keys=True)
 

@@ -1,12 +1,15 @@
 """Which hot-path modules run compiled, and the fallback to their sources.
 
 ``setup.py`` compiles :data:`COMPILED_MODULES` with Cython when it can (same source files,
-same results). Python imports an extension module in preference to the ``.py`` beside it,
-so an out-of-date extension would silently run old code after an edit or a ``git pull``.
-The build records the SHA-256 of every source it compiled (:data:`BUILT_SOURCES_FILE`
-beside the extensions). :func:`install` (called by ``common/__init__.py``) puts a finder
-in front that loads the source instead, with a warning, when the source no longer matches
-that record, and always when the environment variable ``TELEOP_PURE_PYTHON`` is set (a
+same results). A ``.pxd`` beside a source gives its C types (Cython's augmenting
+declarations); the compiled modules call each other through them, so they are used
+together or not at all. Python imports an extension module in preference to the ``.py``
+beside it, so an out-of-date extension would silently run old code after an edit or a
+``git pull``. The build records a SHA-256 of every source (``.py`` plus ``.pxd``) it
+compiled (:data:`BUILT_SOURCES_FILE` beside the extensions). :func:`install` (called by
+``common/__init__.py``) puts a finder in front that loads all the sources instead, with a
+warning naming the modules, when any of them no longer matches that record or has no
+extension, and always when the environment variable ``TELEOP_PURE_PYTHON`` is set (a
 non-empty value). Standard library only: the build imports this module.
 """
 
@@ -39,6 +42,18 @@ BUILT_SOURCES_FILE = "_compiled_sources.json"
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def source_digest(py_path: str) -> str:
+    """SHA-256 of a module's source and of its ``.pxd`` declarations, if any."""
+    digest = hashlib.sha256()
+    with open(py_path, "rb") as f:
+        digest.update(f.read())
+    pxd_path = py_path[: -len(".py")] + ".pxd"
+    if os.path.exists(pxd_path):
+        with open(pxd_path, "rb") as f:
+            digest.update(b"\0pxd\0" + f.read())
+    return digest.hexdigest()
+
+
 def _paths(name: str) -> tuple[str, list[str]]:
     """Source path and existing extension paths of a module of this package."""
     stem = os.path.join(_HERE, name.rsplit(".", 1)[1])
@@ -57,8 +72,7 @@ def _built_digests() -> dict[str, str]:
 
 def _is_stale(name: str, src: str) -> bool:
     """Whether the extension of ``name`` was compiled from another version of ``src``."""
-    with open(src, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest() != _built_digests().get(name)
+    return source_digest(src) != _built_digests().get(name)
 
 
 def stale_extensions() -> list[str]:
@@ -71,8 +85,34 @@ def stale_extensions() -> list[str]:
     return out
 
 
+def _unusable_extensions() -> list[str]:
+    """Hot modules whose extension is missing or stale (empty: the compiled set is usable)."""
+    out = []
+    for name in COMPILED_MODULES:
+        src, exts = _paths(name)
+        if os.path.exists(src) and (not exts or _is_stale(name, src)):
+            out.append(name)
+    return out
+
+
 class _SourceWhenStale(importlib.abc.MetaPathFinder):
-    """Loads the ``.py`` of a hot module when its extension must not be used."""
+    """Loads the ``.py`` of every hot module when their extensions must not be used."""
+
+    def __init__(self) -> None:
+        self._decided: bool | None = None  # whether the extensions are used
+
+    def _use_extensions(self) -> bool:
+        if self._decided is None:
+            unusable = _unusable_extensions()
+            self._decided = not unusable
+            if unusable and len(unusable) < len(COMPILED_MODULES):
+                warnings.warn(
+                    f"{', '.join(unusable)}: not compiled from the current source, running "
+                    "the sources of all hot modules (pip install -e . compiles them again)",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        return self._decided
 
     def find_spec(
         self, fullname: str, path: object = None, target: ModuleType | None = None
@@ -82,15 +122,8 @@ class _SourceWhenStale(importlib.abc.MetaPathFinder):
         src, exts = _paths(fullname)
         if not exts or not os.path.exists(src):
             return None  # nothing compiled (or no source): the normal finders decide
-        if not os.environ.get(PURE_ENV):
-            if not _is_stale(fullname, src):
-                return None  # compiled from this very source: the extension is used
-            warnings.warn(
-                f"{fullname}: compiled from another version of its source, running the "
-                "source (pip install -e . compiles it again)",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        if not os.environ.get(PURE_ENV) and self._use_extensions():
+            return None  # all compiled from these very sources: the extension is used
         return importlib.util.spec_from_file_location(fullname, src)
 
 

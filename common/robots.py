@@ -646,18 +646,19 @@ class Scara(Robot):
         self._l2 = float(p.l2_m)
         self._q = np.zeros(2)
         self._v = np.zeros(2)
+        # The same buffers, as typed views when compiled (robots.pxd): C stores.
+        self._q_view = self._q
+        self._v_view = self._v
 
     def _core(
         self, q1: float, q2: float, dq1: float, dq2: float, fx: float, fy: float
     ) -> tuple[float, float, float, float, float]:
-        qa = self._q
-        qa[0] = q1
-        qa[1] = q2
-        va = self._v
-        va[0] = dq1
-        va[1] = dq2
-        (m11, m12), (_, m22) = pin.crba(self.model, self.data, qa).tolist()
-        h1, h2 = pin.nonLinearEffects(self.model, self.data, qa, va).tolist()
+        self._q_view[0] = q1
+        self._q_view[1] = q2
+        self._v_view[0] = dq1
+        self._v_view[1] = dq2
+        (m11, m12), (_, m22) = pin.crba(self.model, self.data, self._q).tolist()
+        h1, h2 = pin.nonLinearEffects(self.model, self.data, self._q, self._v).tolist()
         if fx != 0.0 or fy != 0.0:
             l1, l2 = self._l1, self._l2
             s1, c1 = math.sin(q1), math.cos(q1)
@@ -800,6 +801,10 @@ class Pantograph(Robot):
         self._q = np.zeros(4)
         self._v = np.zeros(4)
         self._acc = np.zeros(4)
+        # The same buffers, as typed views when compiled (robots.pxd): C stores.
+        self._q_view = self._q
+        self._v_view = self._v
+        self._acc_view = self._acc
         self._home_q = self.inverse_kinematics(np.array((-0.5 * p.a5_m, self._home_y())))
 
     # ----- kinematics -------------------------------------------------------------------
@@ -831,7 +836,8 @@ class Pantograph(Robot):
     def constraint_basis(self, q: np.ndarray) -> np.ndarray:
         """Return S(theta) (4x2), the open-tree velocity dq_full = S dtheta [-]."""
         t1, t5 = q.tolist()
-        p21, p25, p31, p35 = self._rates(self._fk(t1, t5))[:4]
+        c1, s1, c5, s5, _, e2x, e2y, e3x, e3y, _ = self._fk(t1, t5)
+        p21, p25, p31, p35, _, _ = self._rates(c1, s1, c5, s5, e2x, e2y, e3x, e3y)
         return np.array([[1.0, 0.0], [p21 - 1.0, p25], [0.0, 1.0], [p31, p35 - 1.0]])
 
     def _fk(self, t1: float, t5: float) -> tuple[float, ...]:
@@ -873,20 +879,26 @@ class Pantograph(Robot):
         e3x, e3y = (x3 - x4) / a3, (y3 - y4) / a3
         return (c1, s1, c5, s5, x3, e2x, e2y, e3x, e3y, y3)
 
-    def _rates(self, k: tuple[float, ...]) -> tuple[float, ...]:
-        """Passive-rate coefficients d(phi2, phi3)/d(theta1, theta5) and 1/(a s)."""
+    def _rates(
+        self,
+        c1: float,
+        s1: float,
+        c5: float,
+        s5: float,
+        e2x: float,
+        e2y: float,
+        e3x: float,
+        e3y: float,
+    ) -> tuple[float, float, float, float, float, float]:
+        """Passive-rate coefficients d(phi2, phi3)/d(theta1, theta5) and 1/(a s).
+
+        The arguments are the cosines and sines of theta1 and theta5 and the distal unit
+        vectors, as returned by :meth:`_fk`.
+        """
         a1: float = self._a[0]
         a2: float = self._a[1]
         a3: float = self._a[2]
         a4: float = self._a[3]
-        c1: float = k[0]
-        s1: float = k[1]
-        c5: float = k[2]
-        s5: float = k[3]
-        e2x: float = k[5]
-        e2y: float = k[6]
-        e3x: float = k[7]
-        e3y: float = k[8]
         sd = e2x * e3y - e2y * e3x  # sin(phi3 - phi2)
         if not abs(sd) >= _SINGULAR_SIN:  # also catches NaN
             raise UserError("pantograph at a boundary singularity (distal links aligned)")
@@ -970,19 +982,21 @@ class Pantograph(Robot):
         self, q1: float, q2: float
     ) -> tuple[float, float, float, float, float, float]:
         """Handle position and Jacobian on plain floats: (x, y, J11, J12, J21, J22)."""
-        k = self._fk(q1, q2)
-        rates = self._rates(k)
-        p21: float = rates[0]
-        p25: float = rates[1]
+        c1: float
+        s1: float
+        e2x: float
+        e2y: float
+        x3: float
+        y3: float
+        p21: float
+        p25: float
+        c1, s1, c5, s5, x3, e2x, e2y, e3x, e3y, y3 = self._fk(q1, q2)
+        p21, p25, _, _, _, _ = self._rates(c1, s1, c5, s5, e2x, e2y, e3x, e3y)
         a1: float = self._a[0]
         a2: float = self._a[1]
-        c1: float = k[0]
-        s1: float = k[1]
-        e2x: float = k[5]
-        e2y: float = k[6]
         return (
-            k[4],
-            k[9],
+            x3,
+            y3,
             -a1 * s1 - a2 * p21 * e2y,
             -a2 * p25 * e2y,
             a1 * c1 + a2 * p21 * e2x,
@@ -992,10 +1006,9 @@ class Pantograph(Robot):
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Return J(q) (2x2) [m/rad], handle velocity = J dtheta."""
         t1, t5 = q.tolist()
-        k = self._fk(t1, t5)
-        p21, p25 = self._rates(k)[:2]
+        c1, s1, c5, s5, _, e2x, e2y, e3x, e3y, _ = self._fk(t1, t5)
+        p21, p25, _, _, _, _ = self._rates(c1, s1, c5, s5, e2x, e2y, e3x, e3y)
         a1, a2 = self._a[0], self._a[1]
-        c1, s1, e2x, e2y = k[0], k[1], k[5], k[6]
         # dP3 = a1 dtheta1 n(theta1) + a2 dphi2 n(phi2), n(a) = (-sin a, cos a)
         return np.array(
             [
@@ -1047,9 +1060,8 @@ class Pantograph(Robot):
         b2: float
         b3: float
         a1, a2, a3, a4, _ = self._a
-        k = self._fk(q1, q2)
-        c1, s1, c5, s5, _, e2x, e2y, e3x, e3y, _ = k
-        p21, p25, p31, p35, k2, k3 = self._rates(k)
+        c1, s1, c5, s5, _, e2x, e2y, e3x, e3y, _ = self._fk(q1, q2)
+        p21, p25, p31, p35, k2, k3 = self._rates(c1, s1, c5, s5, e2x, e2y, e3x, e3y)
         phi2: float = math.atan2(e2y, e2x)
         phi3: float = math.atan2(e3y, e3x)
         w2 = p21 * dq1 + p25 * dq2  # dphi2 [rad/s]
@@ -1058,21 +1070,21 @@ class Pantograph(Robot):
         u1, u2, u5, u3 = a1 * dq1 * dq1, a2 * w2 * w2, a4 * dq2 * dq2, a3 * w3 * w3
         rx = u1 * c1 + u2 * e2x - u5 * c5 - u3 * e3x
         ry = u1 * s1 + u2 * e2y - u5 * s5 - u3 * e3y
-        qf = self._q
+        qf = self._q_view
         qf[0] = q1
         qf[1] = phi2 - q1
         qf[2] = q2
         qf[3] = phi3 - q2
-        vf = self._v
+        vf = self._v_view
         vf[0] = dq1
         vf[1] = w2 - dq1
         vf[2] = dq2
         vf[3] = w3 - dq2
-        af = self._acc
+        af = self._acc_view
         af[1] = (rx * e3x + ry * e3y) * k2
         af[3] = (rx * e2x + ry * e2y) * k3
-        mm = pin.crba(self.model, self.data, qf).tolist()
-        b0, b1, b2, b3 = pin.rnea(self.model, self.data, qf, vf, af).tolist()
+        mm = pin.crba(self.model, self.data, self._q).tolist()
+        b0, b1, b2, b3 = pin.rnea(self.model, self.data, self._q, self._v, self._acc).tolist()
         row0, row1, row2, row3 = mm
         ma: float = row0[0]  # chain L block
         mb: float = row0[1]

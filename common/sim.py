@@ -27,7 +27,9 @@ from common.channel import ChannelProfile, ChannelRngs, ChannelState, DelayLine,
 from common.config import Config
 from common.core import (
     AppliedCommand,
+    MasterParams,
     PlayoutBuffer,
+    SlaveParams,
     check_feedback,
     master_init,
     master_receive,
@@ -39,7 +41,9 @@ from common.core import (
 )
 from common.errors import UserError
 from common.reference import Reference
+from common.robots import Robot
 from common.setup import (
+    Disturbance,
     delay_upper_bound_s,
     describe_setup,
     device_disturbance,
@@ -143,7 +147,6 @@ def run(
     """
     wall0 = time.perf_counter()
     dt = config.run.dt_s
-    dt_ns = round(dt * NS_PER_S)
     master_robot = device_robot(config, "master")
     slave_robot = device_robot(config, "slave")
     reference = reference_from_config(config, master_robot)
@@ -157,26 +160,177 @@ def run(
     sp = slave_params(config)
     q0 = reference.q_rad[0]
     qm0, qm1 = float(q0[0]), float(q0[1])
-    dqm0 = dqm1 = 0.0
     off = config.slave.initial_offset_rad
-    qs0, qs1 = qm0 + off[0], qm1 + off[1]
-    dqs0 = dqs1 = 0.0
+    periods = _periods(
+        n,
+        dt,
+        master_robot,
+        slave_robot,
+        mp,
+        sp,
+        (m2s, s2m),
+        (
+            ChannelRngs.from_seed(config.run.seed, "m2s"),
+            ChannelRngs.from_seed(config.run.seed, "s2m"),
+        ),
+        round(config.receiver.jitter_buffer_s * NS_PER_S),
+        (device_disturbance(config, "master"), device_disturbance(config, "slave")),
+        (config.operator.stiffness_n_per_m, config.operator.damping_ns_per_m),
+        reference,
+        (qm0, qm1, qm0 + off[0], qm1 + off[1]),
+    )
+    n_done = periods.n
+    n_ref = len(reference.x_m)
+    idx_ref = np.minimum(np.arange(n_done), n_ref - 1)
+    mr = np.frombuffer(periods.master, dtype=float).reshape(-1, len(MASTER_COLUMNS))[:n_done]
+    sr = np.frombuffer(periods.slave, dtype=float).reshape(-1, len(SLAVE_COLUMNS))[:n_done]
+
+    def m_col(name: str) -> np.ndarray:
+        i = MASTER_COLUMNS.index(name)
+        return mr[:, i : i + 2].copy()
+
+    def s_col(name: str) -> np.ndarray:
+        i = SLAVE_COLUMNS.index(name)
+        return sr[:, i : i + 2].copy()
+
+    q_m_arr, q_s_arr = m_col("q_m"), s_col("q_s")
+    log = SimLog(
+        dt_s=dt,
+        n=n_done,
+        t_s=np.arange(n_done) * dt,
+        q_m=q_m_arr,
+        dq_m=m_col("dq_m"),
+        x_m=master_robot.forward_kinematics_batch(q_m_arr),
+        q_ref=reference.q_rad[idx_ref],
+        x_ref=reference.x_m[idx_ref],
+        u=m_col("u"),
+        cmd_q_ref=m_col("cmd_q_ref"),
+        cmd_kp=m_col("cmd_kp"),
+        cmd_kd=m_col("cmd_kd"),
+        cmd_flags=periods.last_cmd_flags,
+        p_est=m_col("p_est"),
+        w_est=m_col("w_est"),
+        p_d=m_col("p_d"),
+        tau_m=m_col("tau_m"),
+        tau_dis_m=m_col("tau_dis_m"),
+        f_hand=m_col("f_hand"),
+        fb_seq=mr[:, MASTER_COLUMNS.index("fb_seq")].astype(np.int64),
+        q_s=q_s_arr,
+        dq_s=s_col("dq_s"),
+        x_s=slave_robot.forward_kinematics_batch(q_s_arr),
+        tau_s=s_col("tau_s"),
+        tau_dis_s=s_col("tau_dis_s"),
+        cmd_seq=sr[:, SLAVE_COLUMNS.index("cmd_seq")].astype(np.int64),
+        fb_flags=sr[:, SLAVE_COLUMNS.index("fb_flags")].astype(np.int64),
+        m2s_delivered=np.array(periods.m2s_delivered, dtype=np.int64).reshape(-1, 2),
+        s2m_delivered=np.array(periods.s2m_delivered, dtype=np.int64).reshape(-1, 2),
+        m2s_delay_ns=np.array(periods.m2s_delay_ns, dtype=np.int64),
+        s2m_delay_ns=np.array(periods.s2m_delay_ns, dtype=np.int64),
+        rejected_commands=periods.rejected_commands,
+        diverged=periods.diverged,
+    )
+    return SimResult(
+        config=config,
+        profiles=(m2s, s2m),
+        log=log,
+        reference=reference,
+        setup=describe_setup(config, mp.controller),
+        wall_s=time.perf_counter() - wall0,
+    )
+
+
+class _Periods(NamedTuple):
+    """What :func:`_periods` recorded (flat buffers, see MASTER_COLUMNS, SLAVE_COLUMNS)."""
+
+    n: int  # periods simulated
+    master: array  # MASTER_COLUMNS per period
+    slave: array  # SLAVE_COLUMNS per period
+    m2s_delay_ns: array  # drawn delay per command (-1: lost) [ns]
+    s2m_delay_ns: array
+    m2s_delivered: array  # release_ns, seq, ... [ns]
+    s2m_delivered: array
+    last_cmd_flags: int
+    rejected_commands: int
+    diverged: bool
+
+
+def _periods(
+    n: int,
+    dt: float,
+    master_robot: Robot,
+    slave_robot: Robot,
+    mp: MasterParams,
+    sp: SlaveParams,
+    profiles: tuple[ChannelProfile, ChannelProfile],
+    rngs: tuple[ChannelRngs, ChannelRngs],
+    jitter_ns: int,
+    disturbances: tuple[Disturbance, Disturbance],
+    hand: tuple[float, float],
+    reference: Reference,
+    q_start: tuple[float, float, float, float],
+) -> _Periods:
+    """The loop of :func:`run`: ``n`` periods of ``dt`` from rest at ``q_start``.
+
+    Args:
+        n: periods to simulate.
+        dt: loop period. [s]
+        master_robot: the master device.
+        slave_robot: the slave robot.
+        mp: master station constants.
+        sp: slave station constants.
+        profiles: channel profiles, m2s and s2m.
+        rngs: their random streams.
+        jitter_ns: both receivers' jitter buffer. [ns]
+        disturbances: external torques on the master and on the slave.
+        hand: operator stiffness [N/m] and damping [N s/m].
+        reference: the operator's target.
+        q_start: master then slave joint angles. [rad]
+
+    Returns:
+        The records of every period and message.
+    """
+    # Annotated locals are C doubles when the module is compiled (setup.py).
+    qm0: float
+    qm1: float
+    dqm0: float = 0.0
+    dqm1: float = 0.0
+    qs0: float
+    qs1: float
+    dqs0: float = 0.0
+    dqs1: float = 0.0
+    x0: float
+    x1: float
+    j11: float
+    j12: float
+    j21: float
+    j22: float
+    xr0: float
+    xr1: float
+    vr0: float
+    vr1: float
+    fh0: float
+    fh1: float
+    tm0: float
+    tm1: float
+    ts0: float
+    ts1: float
+    err: float
+    k_h: float
+    b_h: float
+    qm0, qm1, qs0, qs1 = q_start
+    k_h, b_h = hand
+    m2s, s2m = profiles
+    rng_m2s, rng_s2m = rngs
+    dist_m, dist_s = disturbances
+    dt_ns = round(dt * NS_PER_S)
     ms = master_init(mp, (qm0, qm1))
     ss = slave_init(sp, (qs0, qs1))
-
-    rng_m2s = ChannelRngs.from_seed(config.run.seed, "m2s")
-    rng_s2m = ChannelRngs.from_seed(config.run.seed, "s2m")
     ch_m2s = ChannelState()
     ch_s2m = ChannelState()
-    line_m2s = DelayLine(capacity=1 << 20)
-    line_s2m = DelayLine(capacity=1 << 20)
-    jitter_ns = round(config.receiver.jitter_buffer_s * NS_PER_S)
-    playout_s = PlayoutBuffer(dt_ns, jitter_ns)
-    playout_m = PlayoutBuffer(dt_ns, jitter_ns)
-    dist_s = device_disturbance(config, "slave")
-    dist_m = device_disturbance(config, "master")
-    k_h = config.operator.stiffness_n_per_m
-    b_h = config.operator.damping_ns_per_m
+    line_m2s: DelayLine = DelayLine(capacity=1 << 20)
+    line_s2m: DelayLine = DelayLine(capacity=1 << 20)
+    playout_s: PlayoutBuffer = PlayoutBuffer(dt_ns, jitter_ns)
+    playout_m: PlayoutBuffer = PlayoutBuffer(dt_ns, jitter_ns)
 
     # Per-period records as flat float buffers (MASTER_COLUMNS, SLAVE_COLUMNS), turned into
     # arrays after the loop: no per-period object outlives its period, so the loop reuses
@@ -191,9 +345,6 @@ def run(
     x_ref_all = reference.x_m.tolist()
     dx_ref_all = reference.dx_m_s.tolist()
     n_ref = len(x_ref_all)
-    step_m = master_robot.step_floats
-    step_s = slave_robot.step_floats
-    handle_m = master_robot.handle_floats
     isfinite = math.isfinite
     disturb_m, disturb_s = dist_m.active, dist_s.active
     diverged = False
@@ -236,7 +387,7 @@ def run(
                 seq, echo, fq, fdq = due
                 ms, _ = master_receive(ms, SIM_EPOCH, seq, echo, fq, fdq, t_ns)
             # operator hand on the master handle (force sensed, see common.core)
-            x0, x1, j11, j12, j21, j22 = handle_m(qm0, qm1)
+            x0, x1, j11, j12, j21, j22 = master_robot.handle_floats(qm0, qm1)
             xr0, xr1 = x_ref_all[k if k < n_ref else n_ref - 1]
             vr0, vr1 = dx_ref_all[k if k < n_ref else n_ref - 1]
             fh0 = k_h * (xr0 - x0) + b_h * (vr0 - j11 * dqm0 - j12 * dqm1)
@@ -271,8 +422,12 @@ def run(
                 d = dist_s.at(k * dt)
                 ts0, ts1 = ts0 + d[0], ts1 + d[1]
             try:
-                qm0, qm1, dqm0, dqm1 = step_m(qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt)
-                qs0, qs1, dqs0, dqs1 = step_s(qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt)
+                qm0, qm1, dqm0, dqm1 = master_robot.step_floats(
+                    qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt
+                )
+                qs0, qs1, dqs0, dqs1 = slave_robot.step_floats(
+                    qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt
+                )
             except UserError:  # the linkage reached a singularity: the run has diverged
                 diverged = True
                 break
@@ -283,60 +438,15 @@ def run(
     finally:
         if gc_was_enabled:
             gc.enable()
-    n_done = k + 1
-    idx_ref = np.minimum(np.arange(n_done), n_ref - 1)
-    mr = np.frombuffer(m_buf, dtype=float).reshape(-1, len(MASTER_COLUMNS))[:n_done]
-    sr = np.frombuffer(s_buf, dtype=float).reshape(-1, len(SLAVE_COLUMNS))[:n_done]
-
-    def m_col(name: str) -> np.ndarray:
-        i = MASTER_COLUMNS.index(name)
-        return mr[:, i : i + 2].copy()
-
-    def s_col(name: str) -> np.ndarray:
-        i = SLAVE_COLUMNS.index(name)
-        return sr[:, i : i + 2].copy()
-
-    q_m_arr, q_s_arr = m_col("q_m"), s_col("q_s")
-    log = SimLog(
-        dt_s=dt,
-        n=n_done,
-        t_s=np.arange(n_done) * dt,
-        q_m=q_m_arr,
-        dq_m=m_col("dq_m"),
-        x_m=master_robot.forward_kinematics_batch(q_m_arr),
-        q_ref=reference.q_rad[idx_ref],
-        x_ref=reference.x_m[idx_ref],
-        u=m_col("u"),
-        cmd_q_ref=m_col("cmd_q_ref"),
-        cmd_kp=m_col("cmd_kp"),
-        cmd_kd=m_col("cmd_kd"),
-        cmd_flags=last_flags,
-        p_est=m_col("p_est"),
-        w_est=m_col("w_est"),
-        p_d=m_col("p_d"),
-        tau_m=m_col("tau_m"),
-        tau_dis_m=m_col("tau_dis_m"),
-        f_hand=m_col("f_hand"),
-        fb_seq=mr[:, MASTER_COLUMNS.index("fb_seq")].astype(np.int64),
-        q_s=q_s_arr,
-        dq_s=s_col("dq_s"),
-        x_s=slave_robot.forward_kinematics_batch(q_s_arr),
-        tau_s=s_col("tau_s"),
-        tau_dis_s=s_col("tau_dis_s"),
-        cmd_seq=sr[:, SLAVE_COLUMNS.index("cmd_seq")].astype(np.int64),
-        fb_flags=sr[:, SLAVE_COLUMNS.index("fb_flags")].astype(np.int64),
-        m2s_delivered=np.array(m2s_deliv, dtype=np.int64).reshape(-1, 2),
-        s2m_delivered=np.array(s2m_deliv, dtype=np.int64).reshape(-1, 2),
-        m2s_delay_ns=np.array(m2s_delay, dtype=np.int64),
-        s2m_delay_ns=np.array(s2m_delay, dtype=np.int64),
-        rejected_commands=ss.rejected,
-        diverged=diverged,
-    )
-    return SimResult(
-        config=config,
-        profiles=(m2s, s2m),
-        log=log,
-        reference=reference,
-        setup=describe_setup(config, mp.controller),
-        wall_s=time.perf_counter() - wall0,
+    return _Periods(
+        k + 1,
+        m_buf,
+        s_buf,
+        m2s_delay,
+        s2m_delay,
+        m2s_deliv,
+        s2m_deliv,
+        last_flags,
+        ss.rejected,
+        diverged,
     )

@@ -41,10 +41,10 @@ def _sim(tmp: Path, name: str, args: list[str], env: dict[str, str]) -> tuple[di
     return out, log.read_bytes()
 
 
-def _mode(env: dict[str, str]) -> dict[str, bool]:
+def _mode(env: dict[str, str], cwd: Path = ROOT) -> dict[str, bool]:
     code = "import json; from common import accel; print(json.dumps(accel.compiled_modules()))"
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=cwd
     )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
@@ -73,37 +73,66 @@ def test_compiled_and_pure_runs_are_identical(tmp_path, args):
 
 
 @compiled
-def test_extension_built_from_another_source_is_not_used(tmp_path):
-    """After an edit (or a git pull) the source runs, with a warning, until rebuilt."""
+@pytest.mark.parametrize("edited_file", ["dob.py", "robots.pxd"])
+def test_extension_built_from_another_source_is_not_used(tmp_path, edited_file):
+    """After an edit (or a git pull) the sources run, with a warning, until rebuilt.
+
+    The compiled modules call each other through their .pxd types, so one stale module
+    (its .py or its .pxd edited) sends all of them back to their sources.
+    """
     pkg = tmp_path / "common"
     shutil.copytree(ROOT / "common", pkg, ignore=shutil.ignore_patterns("__pycache__"))
-    src = pkg / "dob.py"
-    src.write_text(src.read_text() + "\nEDITED_AFTER_BUILD = True\n")
+    edited = pkg / edited_file
+    edited.write_text(edited.read_text() + "\n# EDITED_AFTER_BUILD\n")
+    module = "common." + edited_file.split(".")[0]
     env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
     env["PYTHONPATH"] = str(tmp_path)
     code = (
         "import json, warnings\n"
         "warnings.simplefilter('always')\n"
-        "import common.dob, common.smo\n"
+        "import common.sim\n"
         "from common import accel\n"
-        "print(json.dumps([common.dob.__file__, getattr(common.dob, 'EDITED_AFTER_BUILD', 0),"
-        " accel.compiled_modules(), accel.stale_extensions()]))\n"
+        "print(json.dumps([common.sim.__file__, accel.compiled_modules(),"
+        " accel.stale_extensions()]))\n"
     )
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path
     )
     assert proc.returncode == 0, proc.stderr
-    dob_file, edited, modes, stale = json.loads(proc.stdout)
-    assert dob_file == str(src)
-    assert edited is True
-    assert modes["common.dob"] is False
-    assert modes["common.smo"] is True  # the others stay compiled
-    assert stale == ["common.dob"]
-    assert "common.dob: compiled from another version of its source" in proc.stderr
+    sim_file, modes, stale = json.loads(proc.stdout)
+    assert sim_file == str(pkg / "sim.py")
+    assert set(modes) == set(accel.COMPILED_MODULES)
+    assert not any(modes.values())
+    assert stale == [module]
+    assert f"{module}: not compiled from the current source" in proc.stderr
+    # a run from the sources still works
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", "--duration-s", "0.5", "--summary", "s.json"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((tmp_path / "s.json").read_text())["hot_path"] == "pure"
     # without the build's record nothing compiled is trusted
     (pkg / accel.BUILT_SOURCES_FILE).unlink()
+    edited.write_text(edited.read_text().replace("\n# EDITED_AFTER_BUILD\n", ""))
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path
     )
     assert proc.returncode == 0, proc.stderr
-    assert not any(json.loads(proc.stdout)[2].values())
+    assert not any(json.loads(proc.stdout)[1].values())
+
+
+@compiled
+def test_missing_extension_sends_all_to_their_sources(tmp_path):
+    """One extension missing (its build failed): the others cannot be used without it."""
+    pkg = tmp_path / "common"
+    shutil.copytree(ROOT / "common", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    for ext in pkg.glob("robots.*.so"):
+        ext.unlink()
+    env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
+    env["PYTHONPATH"] = str(tmp_path)
+    assert not any(_mode(env, tmp_path).values())
