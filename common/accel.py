@@ -28,6 +28,7 @@ from types import ModuleType
 
 # Compiled in this order; the simulator loop calls all of them every period.
 COMPILED_MODULES = (
+    "common.frozen",
     "common.robots",
     "common.dob",
     "common.smo",

@@ -64,11 +64,12 @@ import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 
 from common.errors import UserError
+from common.frozen import Frozen
 
 Ordering = Literal["independent", "fifo"]
 Direction = Literal["m2s", "s2m"]
@@ -81,6 +82,8 @@ DEFAULT_PAIR = "default"
 DEFAULT_CAPACITY = 8192
 
 _NS_PER_S = 1_000_000_000
+# Normal draws taken from a generator at a time (NormalBlocks).
+_NORMAL_BLOCK = 256
 
 
 def _check_finite(name: str, value: float) -> None:
@@ -330,8 +333,8 @@ class ChannelProfile:
 DEFAULT_PROFILE = ChannelProfile()
 
 
-class ChannelState(NamedTuple):
-    """Immutable state of one channel direction (a NamedTuple: cheap on the hot path).
+class ChannelState(Frozen):
+    """Immutable state of one channel direction (cheap on the hot path, see common.frozen).
 
     Attributes:
         start_ns: Time of the first message (trace origin) [ns]; None before it.
@@ -342,12 +345,23 @@ class ChannelState(NamedTuple):
         drawn: Messages drawn so far (index of the next one, for ReplayDelay).
     """
 
-    start_ns: int | None = None
-    ar1_last_s: float | None = None
-    ar1_last_ns: int | None = None
-    ge_bad: bool = False
-    last_release_ns: int | None = None
-    drawn: int = 0
+    _fields = ("start_ns", "ar1_last_s", "ar1_last_ns", "ge_bad", "last_release_ns", "drawn")
+
+    def __init__(
+        self,
+        start_ns: int | None = None,
+        ar1_last_s: float | None = None,
+        ar1_last_ns: int | None = None,
+        ge_bad: bool = False,
+        last_release_ns: int | None = None,
+        drawn: int = 0,
+    ) -> None:
+        self.start_ns = start_ns
+        self.ar1_last_s = ar1_last_s
+        self.ar1_last_ns = ar1_last_ns
+        self.ge_bad = ge_bad
+        self.last_release_ns = last_release_ns
+        self.drawn = drawn
 
     def after_profile_change(self) -> ChannelState:
         """State to continue with after a profile swap.
@@ -359,6 +373,33 @@ class ChannelState(NamedTuple):
         return ChannelState(ge_bad=self.ge_bad, last_release_ns=self.last_release_ns)
 
 
+class NormalBlocks:
+    """Standard normal draws of one generator, taken from it in blocks.
+
+    numpy fills an array with exactly the values that as many ``standard_normal()`` calls
+    return, so the draws are those of one scalar call each, at a fraction of the cost. The
+    generator runs up to one block ahead; that is seen only by other kinds of draws from
+    it (after a swap to a uniform delay profile, the uniform draws start after the block).
+
+    Args:
+        rng: The generator (owned by this object from now on for normal draws).
+    """
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self._block: list[float] = []
+        self._next = 0
+
+    def draw(self) -> float:
+        """The next standard normal value."""
+        if self._next == len(self._block):
+            self._block = self.rng.standard_normal(_NORMAL_BLOCK).tolist()
+            self._next = 0
+        value = self._block[self._next]
+        self._next += 1
+        return value
+
+
 @dataclass(frozen=True, slots=True)
 class ChannelRngs:
     """Independent random streams of one channel direction.
@@ -368,12 +409,20 @@ class ChannelRngs:
         loss: Loss draws.
         duplicate: Duplication coin flips.
         duplicate_delay: Delay draws for duplicates.
+        delay_normals: The normal draws of ``delay`` (Gaussian and AR(1) delays).
+        duplicate_delay_normals: The normal draws of ``duplicate_delay``.
     """
 
     delay: np.random.Generator
     loss: np.random.Generator
     duplicate: np.random.Generator
     duplicate_delay: np.random.Generator
+    delay_normals: NormalBlocks = field(init=False, repr=False, compare=False)
+    duplicate_delay_normals: NormalBlocks = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "delay_normals", NormalBlocks(self.delay))
+        object.__setattr__(self, "duplicate_delay_normals", NormalBlocks(self.duplicate_delay))
 
     @classmethod
     def from_seed(cls, seed: int, direction: str, pair: str = DEFAULT_PAIR) -> ChannelRngs:
@@ -397,7 +446,7 @@ class ChannelRngs:
         return cls(*gens)
 
 
-class DrawResult(NamedTuple):
+class DrawResult(Frozen):
     """Full outcome of one :func:`draw_detailed` call.
 
     Attributes:
@@ -408,24 +457,37 @@ class DrawResult(NamedTuple):
         lost: Whether the message was dropped.
     """
 
-    state: ChannelState
-    release_ns: tuple[int, ...]
-    delay_ns: tuple[int, ...]
-    lost: bool
+    _fields = ("state", "release_ns", "delay_ns", "lost")
+
+    def __init__(
+        self,
+        state: ChannelState,
+        release_ns: tuple[int, ...],
+        delay_ns: tuple[int, ...],
+        lost: bool,
+    ) -> None:
+        self.state = state
+        self.release_ns = release_ns
+        self.delay_ns = delay_ns
+        self.lost = lost
 
 
 def _sample_delay_s(
-    model: DelayModel, state: ChannelState, t_in_ns: int, rng: np.random.Generator
+    model: DelayModel,
+    state: ChannelState,
+    t_in_ns: int,
+    rng: np.random.Generator,
+    normals: NormalBlocks,
 ) -> tuple[float, float | None]:
-    """Return (delay_s unclamped, new AR(1) value or None)."""
+    """Return (delay_s unclamped, new AR(1) value or None); ``normals`` draws from ``rng``."""
     if isinstance(model, GaussianDelay):
-        return model.mean_s + model.std_s * float(rng.standard_normal()), None
+        return model.mean_s + model.std_s * normals.draw(), None
     if isinstance(model, ConstantDelay):
         return model.delay_s, None
     if isinstance(model, UniformDelay):
         return float(rng.uniform(model.low_s, model.high_s)), None
     if isinstance(model, Ar1Delay):
-        eps = float(rng.standard_normal())
+        eps = normals.draw()
         if state.ar1_last_s is None or state.ar1_last_ns is None:
             value = model.mean_s + model.std_s * eps
         else:
@@ -468,7 +530,7 @@ def draw_detailed(
         delay_s, ar1_value = max(d_ns, 0) / _NS_PER_S, None
         delays = [max(d_ns, round(profile.min_delay_s * _NS_PER_S), 0)]
     else:
-        delay_s, ar1_value = _sample_delay_s(model, state, t_in_ns, rngs.delay)
+        delay_s, ar1_value = _sample_delay_s(model, state, t_in_ns, rngs.delay, rngs.delay_normals)
         delays = [_to_ns(delay_s, profile.min_delay_s)]
     start_ns = t_in_ns if state.start_ns is None else state.start_ns
     ar1_last_s, ar1_last_ns = state.ar1_last_s, state.ar1_last_ns
@@ -491,7 +553,7 @@ def draw_detailed(
         and float(rngs.duplicate.random()) < profile.duplicate_probability
     )
     if duplicated and not lost:
-        dup_s = _duplicate_delay_s(model, state, t_in_ns, rngs.duplicate_delay, delay_s)
+        dup_s = _duplicate_delay_s(model, state, t_in_ns, rngs, delay_s)
         delays.append(_to_ns(dup_s, profile.min_delay_s))
 
     last_release_ns = state.last_release_ns
@@ -520,12 +582,14 @@ def _duplicate_delay_s(
     model: DelayModel,
     state: ChannelState,
     t_in_ns: int,
-    rng: np.random.Generator,
+    rngs: ChannelRngs,
     original_s: float,
 ) -> float:
     if isinstance(model, ConstantDelay | TraceDelay | ReplayDelay):
         return original_s
-    return _sample_delay_s(model, state, t_in_ns, rng)[0]
+    return _sample_delay_s(
+        model, state, t_in_ns, rngs.duplicate_delay, rngs.duplicate_delay_normals
+    )[0]
 
 
 def draw(

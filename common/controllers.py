@@ -40,6 +40,7 @@ import math
 from typing import Any, NamedTuple
 
 from common.errors import UserError
+from common.frozen import Frozen
 from common.messages import COMMAND_FLAG_SLAVE_DOB as FLAG_SLAVE_DOB
 from common.smo import SmoParams, SmoState, smo_init, smo_params, smo_step, zoh_coefficients
 
@@ -65,42 +66,79 @@ def pd_gains(J_nom: Pair, omega_n_rad_s: float, zeta: float) -> Gains:
     )
 
 
-class ControlInput(NamedTuple):
+class ControlInput(Frozen):
     """What the master part sees in one period."""
 
-    k: int  # master step index, also the command's seq
-    q_m: Pair  # master joint position [rad]
-    dq_m: Pair  # master joint velocity [rad/s]
-    p_d: Pair  # newest delayed slave position [rad]
-    w_d: Pair  # newest delayed slave velocity [rad/s]
-    fb_cmd_seq: int  # seq of the command the slave applied when p_d was sampled (-1: none)
-    fb_seq: int = -1  # seq of the newest feedback received (-1: none yet)
+    _fields = ("k", "q_m", "dq_m", "p_d", "w_d", "fb_cmd_seq", "fb_seq")
+
+    def __init__(
+        self,
+        k: int,
+        q_m: Pair,
+        dq_m: Pair,
+        p_d: Pair,
+        w_d: Pair,
+        fb_cmd_seq: int,
+        fb_seq: int = -1,
+    ) -> None:
+        self.k = k  # master step index, also the command's seq
+        self.q_m = q_m  # master joint position [rad]
+        self.dq_m = dq_m  # master joint velocity [rad/s]
+        self.p_d = p_d  # newest delayed slave position [rad]
+        self.w_d = w_d  # newest delayed slave velocity [rad/s]
+        self.fb_cmd_seq = (
+            fb_cmd_seq  # seq of the command the slave applied when p_d was sampled (-1: none)
+        )
+        self.fb_seq = fb_seq  # seq of the newest feedback received (-1: none yet)
 
 
-class ControlOutput(NamedTuple):
+class ControlOutput(Frozen):
     """What the master part decides in one period."""
 
-    tau: Pair  # feed-forward torque for the slave [N m]
-    q_ref: Pair  # slave-side position reference [rad]
-    dq_ref: Pair  # slave-side velocity reference [rad/s]
-    kp: Pair  # slave-side stiffness [N m/rad]
-    kd: Pair  # slave-side damping [N m s/rad]
-    flags: int  # FLAG_SLAVE_DOB
-    tau_master: Pair  # torque on the master device, besides its DOB [N m]
-    p_est: Pair  # the slave position estimate the law used [rad]
-    w_est: Pair  # the slave velocity estimate the law used [rad/s]
+    _fields = ("tau", "q_ref", "dq_ref", "kp", "kd", "flags", "tau_master", "p_est", "w_est")
+
+    def __init__(
+        self,
+        tau: Pair,
+        q_ref: Pair,
+        dq_ref: Pair,
+        kp: Pair,
+        kd: Pair,
+        flags: int,
+        tau_master: Pair,
+        p_est: Pair,
+        w_est: Pair,
+    ) -> None:
+        self.tau = tau  # feed-forward torque for the slave [N m]
+        self.q_ref = q_ref  # slave-side position reference [rad]
+        self.dq_ref = dq_ref  # slave-side velocity reference [rad/s]
+        self.kp = kp  # slave-side stiffness [N m/rad]
+        self.kd = kd  # slave-side damping [N m s/rad]
+        self.flags = flags  # FLAG_SLAVE_DOB
+        self.tau_master = tau_master  # torque on the master device, besides its DOB [N m]
+        self.p_est = p_est  # the slave position estimate the law used [rad]
+        self.w_est = w_est  # the slave velocity estimate the law used [rad/s]
 
 
-class ControllerState(NamedTuple):
+class ControllerState(Frozen):
     """Per-method state; unused parts stay None."""
 
-    smo: SmoState | None
-    # the SMO's initial condition was taken from the first measurement
-    aligned: bool
-    # smo-dc: ring of past predictions, index k % len (mutated in place, owned by this state)
-    history: list[tuple[float, float, float, float]] | None
-    # cdob: low-pass state, network-disturbance model (p, w) and last u
-    cdob: tuple[Pair, Pair, Pair, Pair] | None
+    _fields = ("smo", "aligned", "history", "cdob")
+
+    def __init__(
+        self,
+        smo: SmoState | None,
+        aligned: bool,
+        history: list[tuple[float, float, float, float]] | None,
+        cdob: tuple[Pair, Pair, Pair, Pair] | None,
+    ) -> None:
+        self.smo = smo
+        # the SMO's initial condition was taken from the first measurement
+        self.aligned = aligned
+        # smo-dc: ring of past predictions, index k % len (mutated in place, owned by this state)
+        self.history = history
+        # cdob: low-pass state, network-disturbance model (p, w) and last u
+        self.cdob = cdob
 
 
 class Controller:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 from common.controllers import (
     FLAG_SLAVE_DOB,
@@ -33,6 +33,7 @@ from common.controllers import (
     Gains,
 )
 from common.dob import DobParams, DobState, dob_init, dob_step
+from common.frozen import Frozen
 from common.messages import FEEDBACK_FLAG_TORQUE_LIMITED, FEEDBACK_FLAG_WATCHDOG_HOLD, NO_SEQ
 
 Pair = tuple[float, float]
@@ -106,7 +107,12 @@ class PlayoutBuffer:
         """The newest item due at ``t_ns`` (older due items are dropped), or None."""
         heap = self._heap
         out = None
-        while heap and self.release_ns(heap[0][0]) <= t_ns:
+        if not heap:
+            return out
+        # release_ns(seq) <= t_ns, with the constant part moved to the right-hand side
+        latest = t_ns - self.base_ns - self.jitter_buffer_ns
+        period = self.period_ns
+        while heap and heap[0][0] * period <= latest:
             out = heapq.heappop(heap)[2]
         return out
 
@@ -117,36 +123,82 @@ class PlayoutBuffer:
 # ------------------------------------------------------------------------------- master
 
 
-class MasterParams(NamedTuple):
+class MasterParams(Frozen):
     """Constants of the master station."""
 
-    controller: Controller
-    dob: DobParams
-    torque_limit_nm: float
+    _fields = ("controller", "dob", "torque_limit_nm")
+
+    def __init__(
+        self,
+        controller: Controller,
+        dob: DobParams,
+        torque_limit_nm: float,
+    ) -> None:
+        self.controller = controller
+        self.dob = dob
+        self.torque_limit_nm = torque_limit_nm
 
 
-class MasterCoreState(NamedTuple):
+class MasterCoreState(Frozen):
     """State of the master station between periods."""
 
-    k: int  # next command seq
-    ctrl: ControllerState
-    dob: DobState
-    tau_total_prev: Pair  # motor + sensed operator torque during the last period [N m]
-    fb_seq: int  # seq of the newest feedback accepted (-1: none)
-    fb_epoch: int
-    p_d: Pair  # newest delayed slave position [rad]
-    w_d: Pair  # newest delayed slave velocity [rad/s]
-    fb_cmd_seq: int  # echo carried by that feedback
-    rejected: int  # feedback messages rejected (stale or non-finite)
-    fb_time_ns: int = 0  # local time the newest feedback was accepted [ns]
+    _fields = (
+        "k",
+        "ctrl",
+        "dob",
+        "tau_total_prev",
+        "fb_seq",
+        "fb_epoch",
+        "p_d",
+        "w_d",
+        "fb_cmd_seq",
+        "rejected",
+        "fb_time_ns",
+    )
+
+    def __init__(
+        self,
+        k: int,
+        ctrl: ControllerState,
+        dob: DobState,
+        tau_total_prev: Pair,
+        fb_seq: int,
+        fb_epoch: int,
+        p_d: Pair,
+        w_d: Pair,
+        fb_cmd_seq: int,
+        rejected: int,
+        fb_time_ns: int = 0,
+    ) -> None:
+        self.k = k  # next command seq
+        self.ctrl = ctrl
+        self.dob = dob
+        self.tau_total_prev = (
+            tau_total_prev  # motor + sensed operator torque during the last period [N m]
+        )
+        self.fb_seq = fb_seq  # seq of the newest feedback accepted (-1: none)
+        self.fb_epoch = fb_epoch
+        self.p_d = p_d  # newest delayed slave position [rad]
+        self.w_d = w_d  # newest delayed slave velocity [rad/s]
+        self.fb_cmd_seq = fb_cmd_seq  # echo carried by that feedback
+        self.rejected = rejected  # feedback messages rejected (stale or non-finite)
+        self.fb_time_ns = fb_time_ns  # local time the newest feedback was accepted [ns]
 
 
-class MasterOutput(NamedTuple):
+class MasterOutput(Frozen):
     """Result of one master period."""
 
-    control: ControlOutput
-    tau_motor: Pair  # torque of the master's motors [N m]
-    tau_dis_hat: Pair  # master DOB estimate [N m]
+    _fields = ("control", "tau_motor", "tau_dis_hat")
+
+    def __init__(
+        self,
+        control: ControlOutput,
+        tau_motor: Pair,
+        tau_dis_hat: Pair,
+    ) -> None:
+        self.control = control
+        self.tau_motor = tau_motor  # torque of the master's motors [N m]
+        self.tau_dis_hat = tau_dis_hat  # master DOB estimate [N m]
 
 
 def master_init(params: MasterParams, q0: Pair, dq0: Pair = ZERO) -> MasterCoreState:
@@ -177,12 +229,12 @@ def check_feedback(
     ``foreign-epoch`` (another slave while the current one still reports: a new epoch is
     accepted only after ``FEEDBACK_GONE_NS`` without feedback, e.g. a restarted slave).
     """
-    if not (
-        math.isfinite(q[0])
-        and math.isfinite(q[1])
-        and math.isfinite(dq[0])
-        and math.isfinite(dq[1])
-    ):
+    # Annotated locals are C doubles when the module is compiled (setup.py).
+    q0: float = q[0]
+    q1: float = q[1]
+    dq0: float = dq[0]
+    dq1: float = dq[1]
+    if not (math.isfinite(q0) and math.isfinite(q1) and math.isfinite(dq0) and math.isfinite(dq1)):
         return "non-finite"
     if epoch == state.fb_epoch:
         if seq <= state.fb_seq:
@@ -288,47 +340,107 @@ def master_step(
 # -------------------------------------------------------------------------------- slave
 
 
-class SlaveParams(NamedTuple):
+class SlaveParams(Frozen):
     """Constants of the slave station."""
 
-    dob: DobParams
-    hold_gains: Gains  # PD used by the watchdog hold
-    torque_limit_nm: float
-    watchdog_ns: int
-    max_command_age_ns: int
-    max_command_torque_nm: float
-    max_command_angle_rad: float
+    _fields = (
+        "dob",
+        "hold_gains",
+        "torque_limit_nm",
+        "watchdog_ns",
+        "max_command_age_ns",
+        "max_command_torque_nm",
+        "max_command_angle_rad",
+    )
+
+    def __init__(
+        self,
+        dob: DobParams,
+        hold_gains: Gains,
+        torque_limit_nm: float,
+        watchdog_ns: int,
+        max_command_age_ns: int,
+        max_command_torque_nm: float,
+        max_command_angle_rad: float,
+    ) -> None:
+        self.dob = dob
+        self.hold_gains = hold_gains  # PD used by the watchdog hold
+        self.torque_limit_nm = torque_limit_nm
+        self.watchdog_ns = watchdog_ns
+        self.max_command_age_ns = max_command_age_ns
+        self.max_command_torque_nm = max_command_torque_nm
+        self.max_command_angle_rad = max_command_angle_rad
 
 
-class AppliedCommand(NamedTuple):
+class AppliedCommand(Frozen):
     """The fields of a command the slave law uses (a subset of ``messages.Command``)."""
 
-    epoch: int
-    seq: int
-    stamp_ns: int
-    tau: Pair
-    q_ref: Pair
-    dq_ref: Pair
-    kp: Pair
-    kd: Pair
-    flags: int
+    _fields = ("epoch", "seq", "stamp_ns", "tau", "q_ref", "dq_ref", "kp", "kd", "flags")
+
+    def __init__(
+        self,
+        epoch: int,
+        seq: int,
+        stamp_ns: int,
+        tau: Pair,
+        q_ref: Pair,
+        dq_ref: Pair,
+        kp: Pair,
+        kd: Pair,
+        flags: int,
+    ) -> None:
+        self.epoch = epoch
+        self.seq = seq
+        self.stamp_ns = stamp_ns
+        self.tau = tau
+        self.q_ref = q_ref
+        self.dq_ref = dq_ref
+        self.kp = kp
+        self.kd = kd
+        self.flags = flags
 
 
-class SlaveCoreState(NamedTuple):
+class SlaveCoreState(Frozen):
     """State of the slave station between periods."""
 
-    k: int  # next feedback seq
-    dob: DobState
-    tau_prev: Pair  # motor torque applied during the last period [N m]
-    cmd: AppliedCommand | None  # newest valid command
-    cmd_received_ns: int  # local time it was received [ns]
-    holding: bool
-    q_hold: Pair  # position held by the watchdog [rad]
-    rejected: int  # total rejected commands
-    reject_reasons: tuple[tuple[str, int], ...]  # (reason, count), first-seen order
-    # Smallest receive-time-minus-stamp seen for the current master epoch (clock offset
-    # plus minimum delay; the hosts' clocks need not agree), None before the first. [ns]
-    transit_min_ns: int | None = None
+    _fields = (
+        "k",
+        "dob",
+        "tau_prev",
+        "cmd",
+        "cmd_received_ns",
+        "holding",
+        "q_hold",
+        "rejected",
+        "reject_reasons",
+        "transit_min_ns",
+    )
+
+    def __init__(
+        self,
+        k: int,
+        dob: DobState,
+        tau_prev: Pair,
+        cmd: AppliedCommand | None,
+        cmd_received_ns: int,
+        holding: bool,
+        q_hold: Pair,
+        rejected: int,
+        reject_reasons: tuple[tuple[str, int], ...],
+        transit_min_ns: int | None = None,
+    ) -> None:
+        self.k = k  # next feedback seq
+        self.dob = dob
+        self.tau_prev = tau_prev  # motor torque applied during the last period [N m]
+        self.cmd = cmd  # newest valid command
+        self.cmd_received_ns = cmd_received_ns  # local time it was received [ns]
+        self.holding = holding
+        self.q_hold = q_hold  # position held by the watchdog [rad]
+        self.rejected = rejected  # total rejected commands
+        self.reject_reasons = reject_reasons  # (reason, count), first-seen order
+        # Smallest receive-time-minus-stamp seen for the current master epoch (clock offset
+        # plus minimum delay; the hosts' clocks need not agree), None before the first. [ns]
+        self.transit_min_ns = transit_min_ns
 
 
 def slave_init(params: SlaveParams, q0: Pair, dq0: Pair = ZERO) -> SlaveCoreState:
@@ -369,10 +481,12 @@ def check_command(
     ``max_command_age`` (resp. undercuts it by as much). Comparing transit times, not
     stamps, makes the check independent of the offset between the two hosts' clocks.
     """
-    values = (*cmd.tau, *cmd.q_ref, *cmd.dq_ref, *cmd.kp, *cmd.kd)
-    for v in values:
-        if not math.isfinite(v):
-            return "non-finite"
+    v: float  # a C double when compiled (setup.py)
+    # (Not a starred tuple of the fields: Cython 3.3 types its items as the fields' type.)
+    for pair in (cmd.tau, cmd.q_ref, cmd.dq_ref, cmd.kp, cmd.kd):
+        for v in pair:
+            if not math.isfinite(v):
+                return "non-finite"
     tl, al = params.max_command_torque_nm, params.max_command_angle_rad
     for v in cmd.tau:
         if abs(v) > tl:
@@ -383,9 +497,10 @@ def check_command(
     for v in cmd.dq_ref:
         if abs(v) > MAX_COMMAND_SPEED_RAD_S:
             return "out-of-range"
-    for v in (*cmd.kp, *cmd.kd):
-        if v < 0.0 or v > 1e4:
-            return "out-of-range"
+    for pair in (cmd.kp, cmd.kd):
+        for v in pair:
+            if v < 0.0 or v > 1e4:
+                return "out-of-range"
     current = state.cmd
     if current is not None:
         if cmd.epoch == current.epoch:
@@ -458,15 +573,26 @@ def slave_apply(state: SlaveCoreState, cmd: AppliedCommand, t_ns: int) -> SlaveC
     )
 
 
-class SlaveOutput(NamedTuple):
+class SlaveOutput(Frozen):
     """Result of one slave period."""
 
-    tau: Pair  # motor torque to apply [N m]
-    tau_dis_hat: Pair  # DOB estimate [N m]
-    cmd_seq: int  # seq of the command applied (-1 when holding)
-    cmd_stamp_ns: int
-    cmd_epoch: int
-    flags: int  # FEEDBACK_FLAG_*
+    _fields = ("tau", "tau_dis_hat", "cmd_seq", "cmd_stamp_ns", "cmd_epoch", "flags")
+
+    def __init__(
+        self,
+        tau: Pair,
+        tau_dis_hat: Pair,
+        cmd_seq: int,
+        cmd_stamp_ns: int,
+        cmd_epoch: int,
+        flags: int,
+    ) -> None:
+        self.tau = tau  # motor torque to apply [N m]
+        self.tau_dis_hat = tau_dis_hat  # DOB estimate [N m]
+        self.cmd_seq = cmd_seq  # seq of the command applied (-1 when holding)
+        self.cmd_stamp_ns = cmd_stamp_ns
+        self.cmd_epoch = cmd_epoch
+        self.flags = flags  # FEEDBACK_FLAG_*
 
 
 def slave_step(

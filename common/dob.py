@@ -27,28 +27,48 @@ loop: ``tau_{k-1}`` is the torque that produced ``w_k``.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+
+from common.frozen import Frozen
 
 Pair = tuple[float, float]
 
 
-class DobParams(NamedTuple):
+class DobParams(Frozen):
     """Constants of one robot's DOBs (one per joint)."""
 
-    J_nom: Pair  # nominal inertia per joint [kg m^2]
-    b_nom: Pair  # nominal viscous friction per joint [N m s/rad]
-    cutoff_rad_s: float  # g [rad/s]
-    dt_s: float  # loop period Ts [s]
-    pole: float  # exp(-g Ts) [-]
-    alpha: Pair  # exp(-b Ts / J) [-]
-    inv_beta: Pair  # b / (1 - alpha) [N m s/rad]
+    _fields = ("J_nom", "b_nom", "cutoff_rad_s", "dt_s", "pole", "alpha", "inv_beta")
+
+    def __init__(
+        self,
+        J_nom: Pair,
+        b_nom: Pair,
+        cutoff_rad_s: float,
+        dt_s: float,
+        pole: float,
+        alpha: Pair,
+        inv_beta: Pair,
+    ) -> None:
+        self.J_nom = J_nom  # nominal inertia per joint [kg m^2]
+        self.b_nom = b_nom  # nominal viscous friction per joint [N m s/rad]
+        self.cutoff_rad_s = cutoff_rad_s  # g [rad/s]
+        self.dt_s = dt_s  # loop period Ts [s]
+        self.pole = pole  # exp(-g Ts) [-]
+        self.alpha = alpha  # exp(-b Ts / J) [-]
+        self.inv_beta = inv_beta  # b / (1 - alpha) [N m s/rad]
 
 
-class DobState(NamedTuple):
+class DobState(Frozen):
     """Estimate and the previous velocity sample, per joint."""
 
-    tau_hat: Pair  # [N m]
-    dq_prev: Pair  # [rad/s]
+    _fields = ("tau_hat", "dq_prev")
+
+    def __init__(
+        self,
+        tau_hat: Pair,
+        dq_prev: Pair,
+    ) -> None:
+        self.tau_hat = tau_hat  # [N m]
+        self.dq_prev = dq_prev  # [rad/s]
 
 
 def dob_params(J_nom: Pair, b_nom: Pair, cutoff_rad_s: float, dt_s: float) -> DobParams:

@@ -1,5 +1,16 @@
 # Compiled types of common/sim.py (Cython augmenting declarations, see common/robots.pxd):
-# with these known as extension types, the loop calls their methods in C.
-from common.channel cimport DelayLine
-from common.core cimport PlayoutBuffer
+# with these known as extension types, the loop reads their fields and calls the robots'
+# step in C.
+from common.channel cimport ChannelState, DelayLine, DrawResult
+from common.controllers cimport ControlOutput
+from common.core cimport (
+    AppliedCommand,
+    MasterCoreState,
+    MasterOutput,
+    PlayoutBuffer,
+    SlaveCoreState,
+    SlaveOutput,
+)
 from common.robots cimport Robot
+
+cimport cython

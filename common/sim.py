@@ -16,19 +16,30 @@ same seed gives the same bytes: no clock is read except to report ``wall_s``.
 from __future__ import annotations
 
 import gc
-import math
 import time
 from array import array
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from common.channel import ChannelProfile, ChannelRngs, ChannelState, DelayLine, draw_detailed
+from common.channel import (
+    ChannelProfile,
+    ChannelRngs,
+    ChannelState,
+    DelayLine,
+    DrawResult,
+    draw_detailed,
+)
 from common.config import Config
+from common.controllers import ControlOutput
 from common.core import (
     AppliedCommand,
+    MasterCoreState,
+    MasterOutput,
     MasterParams,
     PlayoutBuffer,
+    SlaveCoreState,
+    SlaveOutput,
     SlaveParams,
     check_feedback,
     master_init,
@@ -182,8 +193,8 @@ def run(
     n_done = periods.n
     n_ref = len(reference.x_m)
     idx_ref = np.minimum(np.arange(n_done), n_ref - 1)
-    mr = np.frombuffer(periods.master, dtype=float).reshape(-1, len(MASTER_COLUMNS))[:n_done]
-    sr = np.frombuffer(periods.slave, dtype=float).reshape(-1, len(SLAVE_COLUMNS))[:n_done]
+    mr = periods.master
+    sr = periods.slave
 
     def m_col(name: str) -> np.ndarray:
         i = MASTER_COLUMNS.index(name)
@@ -243,10 +254,10 @@ class _Periods(NamedTuple):
     """What :func:`_periods` recorded (flat buffers, see MASTER_COLUMNS, SLAVE_COLUMNS)."""
 
     n: int  # periods simulated
-    master: array  # MASTER_COLUMNS per period
-    slave: array  # SLAVE_COLUMNS per period
-    m2s_delay_ns: array  # drawn delay per command (-1: lost) [ns]
-    s2m_delay_ns: array
+    master: np.ndarray  # (n, MASTER_COLUMNS)
+    slave: np.ndarray  # (n, SLAVE_COLUMNS)
+    m2s_delay_ns: np.ndarray  # drawn delay per command (-1: lost) [ns]
+    s2m_delay_ns: np.ndarray
     m2s_delivered: array  # release_ns, seq, ... [ns]
     s2m_delivered: array
     last_cmd_flags: int
@@ -323,29 +334,39 @@ def _periods(
     rng_m2s, rng_s2m = rngs
     dist_m, dist_s = disturbances
     dt_ns = round(dt * NS_PER_S)
-    ms = master_init(mp, (qm0, qm1))
-    ss = slave_init(sp, (qs0, qs1))
-    ch_m2s = ChannelState()
-    ch_s2m = ChannelState()
+    # Typed (extension types when compiled): C field reads in the loop.
+    ms: MasterCoreState = master_init(mp, (qm0, qm1))
+    ss: SlaveCoreState = slave_init(sp, (qs0, qs1))
+    so: SlaveOutput
+    mo: MasterOutput
+    c: ControlOutput
+    cmd: AppliedCommand
+    res: DrawResult
+    ch_m2s: ChannelState = ChannelState()
+    ch_s2m: ChannelState = ChannelState()
     line_m2s: DelayLine = DelayLine(capacity=1 << 20)
     line_s2m: DelayLine = DelayLine(capacity=1 << 20)
     playout_s: PlayoutBuffer = PlayoutBuffer(dt_ns, jitter_ns)
     playout_m: PlayoutBuffer = PlayoutBuffer(dt_ns, jitter_ns)
 
-    # Per-period records as flat float buffers (MASTER_COLUMNS, SLAVE_COLUMNS), turned into
-    # arrays after the loop: no per-period object outlives its period, so the loop reuses
-    # warm memory. Messages in flight travel inside the delay lines and regulators.
-    m_buf = array("d")
-    s_buf = array("d")
-    m2s_delay = array("q")
-    s2m_delay = array("q")
+    # Per-period records, one row per period (MASTER_COLUMNS, SLAVE_COLUMNS), written
+    # through typed views when compiled (sim.pxd): no per-period object outlives its period,
+    # so the loop reuses warm memory. Messages in flight travel inside the delay lines and
+    # regulators.
+    m_rec = np.zeros((n, len(MASTER_COLUMNS)))
+    s_rec = np.zeros((n, len(SLAVE_COLUMNS)))
+    m2s_delay = np.zeros(n, dtype=np.int64)
+    s2m_delay = np.zeros(n, dtype=np.int64)
+    mv: cython.double[:, ::1] = m_rec  # noqa: F821
+    sv: cython.double[:, ::1] = s_rec  # noqa: F821
+    m2s_delay_view: cython.longlong[::1] = m2s_delay  # noqa: F821
+    s2m_delay_view: cython.longlong[::1] = s2m_delay  # noqa: F821
     m2s_deliv = array("q")  # release_ns, seq, ...
     s2m_deliv = array("q")
     last_flags = 0
     x_ref_all = reference.x_m.tolist()
     dx_ref_all = reference.dx_m_s.tolist()
     n_ref = len(x_ref_all)
-    isfinite = math.isfinite
     disturb_m, disturb_s = dist_m.active, dist_s.active
     diverged = False
 
@@ -371,7 +392,7 @@ def _periods(
             fb = (k, so.cmd_seq, qs, dqs)  # seq, echo, q, dq
             res = draw_detailed(s2m, ch_s2m, t_ns, rng_s2m)
             ch_s2m = res.state
-            s2m_delay.append(-1 if res.lost else res.delay_ns[0])
+            s2m_delay_view[k] = -1 if res.lost else res.delay_ns[0]
             for release_ns in res.release_ns:
                 line_s2m.push(release_ns, fb)
             # ---- master station
@@ -399,19 +420,48 @@ def _periods(
             last_flags = c.flags
             res = draw_detailed(m2s, ch_m2s, t_ns, rng_m2s)
             ch_m2s = res.state
-            m2s_delay.append(-1 if res.lost else res.delay_ns[0])
+            m2s_delay_view[k] = -1 if res.lost else res.delay_ns[0]
             for release_ns in res.release_ns:
                 line_m2s.push(release_ns, cmd)
             # ---- records (MASTER_COLUMNS, SLAVE_COLUMNS)
             pe, we, pd, tm, td = c.p_est, c.w_est, ms.p_d, mo.tau_motor, mo.tau_dis_hat
             u, qr, kp, kd = c.tau, c.q_ref, c.kp, c.kd
-            m_buf.extend(
-                (qm0, qm1, dqm0, dqm1, fh0, fh1, ms.fb_seq, pe[0], pe[1], we[0], we[1])
-                + (pd[0], pd[1], tm[0], tm[1], td[0], td[1], u[0], u[1], qr[0], qr[1])
-                + (kp[0], kp[1], kd[0], kd[1])
-            )
+            mv[k, 0] = qm0
+            mv[k, 1] = qm1
+            mv[k, 2] = dqm0
+            mv[k, 3] = dqm1
+            mv[k, 4] = fh0
+            mv[k, 5] = fh1
+            mv[k, 6] = ms.fb_seq
+            mv[k, 7] = pe[0]
+            mv[k, 8] = pe[1]
+            mv[k, 9] = we[0]
+            mv[k, 10] = we[1]
+            mv[k, 11] = pd[0]
+            mv[k, 12] = pd[1]
+            mv[k, 13] = tm[0]
+            mv[k, 14] = tm[1]
+            mv[k, 15] = td[0]
+            mv[k, 16] = td[1]
+            mv[k, 17] = u[0]
+            mv[k, 18] = u[1]
+            mv[k, 19] = qr[0]
+            mv[k, 20] = qr[1]
+            mv[k, 21] = kp[0]
+            mv[k, 22] = kp[1]
+            mv[k, 23] = kd[0]
+            mv[k, 24] = kd[1]
             st, sd = so.tau, so.tau_dis_hat
-            s_buf.extend((qs0, qs1, dqs0, dqs1, so.cmd_seq, so.flags, st[0], st[1], sd[0], sd[1]))
+            sv[k, 0] = qs0
+            sv[k, 1] = qs1
+            sv[k, 2] = dqs0
+            sv[k, 3] = dqs1
+            sv[k, 4] = so.cmd_seq
+            sv[k, 5] = so.flags
+            sv[k, 6] = st[0]
+            sv[k, 7] = st[1]
+            sv[k, 8] = sd[0]
+            sv[k, 9] = sd[1]
             # ---- plants, inputs held over the period
             tm0, tm1 = mo.tau_motor
             if disturb_m:
@@ -432,18 +482,19 @@ def _periods(
                 diverged = True
                 break
             err = abs(qs0 - qm0) + abs(qs1 - qm1)
-            if not (isfinite(err) and err < DIVERGED_RAD):
+            if not err < DIVERGED_RAD:  # also NaN and inf
                 diverged = True
                 break
     finally:
         if gc_was_enabled:
             gc.enable()
+    n_done = k + 1
     return _Periods(
-        k + 1,
-        m_buf,
-        s_buf,
-        m2s_delay,
-        s2m_delay,
+        n_done,
+        m_rec[:n_done],
+        s_rec[:n_done],
+        m2s_delay[:n_done],
+        s2m_delay[:n_done],
         m2s_deliv,
         s2m_deliv,
         last_flags,

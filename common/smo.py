@@ -31,39 +31,77 @@ eq. 36). The model part is discretized exactly (zero-order hold over the period)
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+
+from common.frozen import Frozen
 
 Pair = tuple[float, float]
 
 
-class SmoParams(NamedTuple):
+class SmoParams(Frozen):
     """Constants of the per-joint SMO."""
 
-    J: Pair  # nominal inertia J_s [kg m^2]
-    b: Pair  # nominal viscous friction b_s [N m s/rad]
-    slope_c: float  # C of eq. (20) [1/s]
-    K: Pair  # switching gain of eq. (25) [N m]
-    boundary_layer: float  # phi; 0 = pure signum [rad/s]
-    switching_sign: int  # +1 converges, -1 is eq. (25) as printed
-    dt_s: float  # [s]
-    # Exact ZOH of dp = w, J dw = -b w + v over dt:
-    # w+ = alpha w + beta v, p+ = p + gamma w + delta v
-    alpha: Pair
-    beta: Pair
-    gamma: Pair
-    delta: Pair
+    _fields = (
+        "J",
+        "b",
+        "slope_c",
+        "K",
+        "boundary_layer",
+        "switching_sign",
+        "dt_s",
+        "alpha",
+        "beta",
+        "gamma",
+        "delta",
+    )
+
+    def __init__(
+        self,
+        J: Pair,
+        b: Pair,
+        slope_c: float,
+        K: Pair,
+        boundary_layer: float,
+        switching_sign: int,
+        dt_s: float,
+        alpha: Pair,
+        beta: Pair,
+        gamma: Pair,
+        delta: Pair,
+    ) -> None:
+        self.J = J  # nominal inertia J_s [kg m^2]
+        self.b = b  # nominal viscous friction b_s [N m s/rad]
+        self.slope_c = slope_c  # C of eq. (20) [1/s]
+        self.K = K  # switching gain of eq. (25) [N m]
+        self.boundary_layer = boundary_layer  # phi; 0 = pure signum [rad/s]
+        self.switching_sign = switching_sign  # +1 converges, -1 is eq. (25) as printed
+        self.dt_s = dt_s  # [s]
+        # Exact ZOH of dp = w, J dw = -b w + v over dt:
+        # w+ = alpha w + beta v, p+ = p + gamma w + delta v
+        self.alpha = alpha
+        self.beta = beta
+        self.gamma = gamma
+        self.delta = delta
 
 
-class SmoState(NamedTuple):
+class SmoState(Frozen):
     """Observer state per joint."""
 
-    # p^_k minus the half trapezoid step of the next velocity sample: p^ integrates
-    # w^ = w_d + eta with the trapezoidal rule over the sampled w_d (consistent with how a
-    # sampled position follows its velocity), completed when that sample arrives. [rad]
-    p_hat: Pair
-    eta: Pair  # w^ - w_d [rad/s]
-    p_e: Pair  # predicted slave position p(t + T1) [rad]
-    w_e: Pair  # predicted slave velocity w(t + T1) [rad/s]
+    _fields = ("p_hat", "eta", "p_e", "w_e")
+
+    def __init__(
+        self,
+        p_hat: Pair,
+        eta: Pair,
+        p_e: Pair,
+        w_e: Pair,
+    ) -> None:
+        # p^_k minus the half trapezoid step of the next velocity sample: p^ integrates
+        # w^ = w_d + eta with the trapezoidal rule over the sampled w_d (consistent with how a
+        # sampled position follows its velocity), completed when that sample arrives. [rad]
+        self.p_hat = p_hat
+        self.eta = eta  # w^ - w_d [rad/s]
+        self.p_e = p_e  # predicted slave position p(t + T1) [rad]
+        self.w_e = w_e  # predicted slave velocity w(t + T1) [rad/s]
 
 
 def zoh_coefficients(J: float, b: float, dt_s: float) -> tuple[float, float, float, float]:
@@ -138,36 +176,60 @@ def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) 
     Returns:
         The next state.
     """
-    # Annotated locals are C doubles when the module is compiled (setup.py).
-    C: float = params.slope_c
-    dt: float = params.dt_s
-    half: float = 0.5 * dt
-    phi: float = params.boundary_layer
-    sgn: float = params.switching_sign
-    p_hat_new = [0.0, 0.0]
-    eta_new = [0.0, 0.0]
-    p_e_new = [0.0, 0.0]
-    w_e_new = [0.0, 0.0]
-    for i in (0, 1):
-        eta: float = state.eta[i]
-        wd: float = w_d[i]
-        p_hat: float = state.p_hat[i] + half * wd  # complete the trapezoid: p^_k
-        sigma: float = -eta + C * (p_d[i] - p_hat)  # (19)-(21): e = p_d - p^, de/dt = -eta
-        gain: float = params.K[i] / params.J[i]
-        # eta' = -C eta + s (K/J) sgn(sigma)   (from (16), (24), (25))
-        eta_new[i] = eta + dt * (-C * eta + sgn * gain * _switch(sigma, phi))
-        p_hat_new[i] = p_hat + dt * eta + half * wd  # (15), w^ = w_d + eta
-        # (26): J w_e' = -b w_e + u + J C eta, exact ZOH
-        v: float = u[i] + params.J[i] * C * eta
-        w_e: float = state.w_e[i]
-        p_e_new[i] = state.p_e[i] + params.gamma[i] * w_e + params.delta[i] * v
-        w_e_new[i] = params.alpha[i] * w_e + params.beta[i] * v
-    return SmoState(
-        (p_hat_new[0], p_hat_new[1]),
-        (eta_new[0], eta_new[1]),
-        (p_e_new[0], p_e_new[1]),
-        (w_e_new[0], w_e_new[1]),
+    C, dt, phi = params.slope_c, params.dt_s, params.boundary_layer
+    sgn = float(params.switching_sign)
+    J, K, alpha, beta, gamma, delta = (
+        params.J,
+        params.K,
+        params.alpha,
+        params.beta,
+        params.gamma,
+        params.delta,
     )
+    p_hat_0, eta_0, p_e_0, w_e_0 = _joint_step(
+        C, dt, phi, sgn, K[0] / J[0], J[0], alpha[0], beta[0], gamma[0], delta[0],
+        state.p_hat[0], state.eta[0], state.p_e[0], state.w_e[0], u[0], p_d[0], w_d[0],
+    )  # fmt: skip
+    p_hat_1, eta_1, p_e_1, w_e_1 = _joint_step(
+        C, dt, phi, sgn, K[1] / J[1], J[1], alpha[1], beta[1], gamma[1], delta[1],
+        state.p_hat[1], state.eta[1], state.p_e[1], state.w_e[1], u[1], p_d[1], w_d[1],
+    )  # fmt: skip
+    return SmoState((p_hat_0, p_hat_1), (eta_0, eta_1), (p_e_0, p_e_1), (w_e_0, w_e_1))
+
+
+def _joint_step(
+    C: float,
+    dt: float,
+    phi: float,
+    sgn: float,
+    gain: float,
+    J: float,
+    alpha: float,
+    beta: float,
+    gamma: float,
+    delta: float,
+    p_hat: float,
+    eta: float,
+    p_e: float,
+    w_e: float,
+    u: float,
+    p_d: float,
+    w_d: float,
+) -> tuple[float, float, float, float]:
+    """:func:`smo_step` for one joint: the next (p_hat, eta, p_e, w_e).
+
+    ``gain`` is K/J, the other arguments are the joint's fields of the parameters, state
+    and inputs of :func:`smo_step`.
+    """
+    half = 0.5 * dt
+    p_hat_k = p_hat + half * w_d  # complete the trapezoid: p^_k
+    sigma = -eta + C * (p_d - p_hat_k)  # (19)-(21): e = p_d - p^, de/dt = -eta
+    # eta' = -C eta + s (K/J) sgn(sigma)   (from (16), (24), (25))
+    eta_next = eta + dt * (-C * eta + sgn * gain * _switch(sigma, phi))
+    p_hat_next = p_hat_k + dt * eta + half * w_d  # (15), w^ = w_d + eta
+    # (26): J w_e' = -b w_e + u + J C eta, exact ZOH
+    v = u + J * C * eta
+    return p_hat_next, eta_next, p_e + gamma * w_e + delta * v, alpha * w_e + beta * v
 
 
 def sliding_variable(params: SmoParams, state: SmoState, p_d: Pair, w_d: Pair) -> Pair:

@@ -1,0 +1,4 @@
+# Compiled type of common/frozen.py (Cython augmenting declarations, see common/robots.pxd).
+
+cdef class Frozen:
+    pass
