@@ -6,6 +6,9 @@ cdef class DelayLine:
     cdef list _heap
     cdef object _counter
 
+    cpdef bint push(self, release_ns, item) except -1
+    cpdef list pop_due_entries(self, now_ns)
+
 from common.frozen cimport Frozen
 
 cdef class ChannelState(Frozen):
@@ -16,3 +19,14 @@ cdef class DrawResult(Frozen):
     cdef readonly ChannelState state
     cdef readonly tuple release_ns, delay_ns
     cdef readonly bint lost
+
+cdef class NormalBlocks:
+    cdef public object rng
+    cdef list _block
+    cdef Py_ssize_t _next
+
+    cpdef double draw(self) except? -1.0
+
+cpdef tuple _sample_delay_s(model, ChannelState state, t_in_ns, rng, NormalBlocks normals)
+cpdef object _to_ns(double delay_s, double min_delay_s)
+cpdef DrawResult draw_detailed(profile, ChannelState state, t_in_ns, rngs)

@@ -57,19 +57,19 @@ from __future__ import annotations
 
 import bisect
 import csv
-import heapq
 import math
 import tomllib
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from heapq import heappop, heappush
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from common.errors import UserError
-from common.frozen import Frozen
+from common.frozen import Frozen, Int
 
 Ordering = Literal["independent", "fifo"]
 Direction = Literal["m2s", "s2m"]
@@ -475,7 +475,7 @@ class DrawResult(Frozen):
 def _sample_delay_s(
     model: DelayModel,
     state: ChannelState,
-    t_in_ns: int,
+    t_in_ns: Int,
     rng: np.random.Generator,
     normals: NormalBlocks,
 ) -> tuple[float, float | None]:
@@ -508,7 +508,7 @@ def _to_ns(delay_s: float, min_delay_s: float) -> int:
 
 
 def draw_detailed(
-    profile: ChannelProfile, state: ChannelState, t_in_ns: int, rngs: ChannelRngs
+    profile: ChannelProfile, state: ChannelState, t_in_ns: Int, rngs: ChannelRngs
 ) -> DrawResult:
     """Decide the fate of one message entering the channel.
 
@@ -633,21 +633,21 @@ class DelayLine:
         self._heap: list[tuple[int, int, Any]] = []
         self._counter = 0
 
-    def push(self, release_ns: int, item: Any) -> bool:
+    def push(self, release_ns: Int, item: Any) -> bool:
         """Schedule an item; return False (and count a drop) when full."""
         if len(self._heap) >= self.capacity:
             self.dropped += 1
             return False
-        heapq.heappush(self._heap, (release_ns, self._counter, item))
+        heappush(self._heap, (release_ns, self._counter, item))
         self._counter += 1
         return True
 
-    def pop_due_entries(self, now_ns: int) -> list[tuple[int, Any]]:
+    def pop_due_entries(self, now_ns: Int) -> list[tuple[int, Any]]:
         """Remove and return ``(release_ns, item)`` with ``release_ns <= now_ns``, in order."""
         heap = self._heap
         out = []
         while heap and heap[0][0] <= now_ns:
-            release_ns, _, item = heapq.heappop(heap)
+            release_ns, _, item = heappop(heap)
             out.append((release_ns, item))
         return out
 

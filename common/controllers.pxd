@@ -1,7 +1,7 @@
 # Compiled types of common/controllers.py (Cython augmenting declarations, see
 # common/robots.pxd).
 from common.frozen cimport Frozen
-from common.smo cimport SmoParams, SmoState
+from common.smo cimport SmoParams, SmoState, smo_step
 
 cdef class ControlInput(Frozen):
     cdef readonly object k, fb_cmd_seq, fb_seq
@@ -23,3 +23,5 @@ cdef class Controller:
     cdef readonly double dt_s, cdob_cutoff_rad_s, cdob_pole
     cdef readonly SmoParams smo
     cdef readonly bint plike_use_dob
+
+    cpdef tuple step(self, ControllerState state, ControlInput inp)

@@ -8,8 +8,11 @@ cdef class PlayoutBuffer:
     cdef public object reanchors
     cdef list _heap
 
+    cpdef push(self, seq, item, t_arrival_ns)
+    cpdef pop_due(self, t_ns)
+
 from common.controllers cimport Controller, ControllerState, ControlOutput
-from common.dob cimport DobParams, DobState
+from common.dob cimport DobParams, DobState, dob_step
 from common.frozen cimport Frozen
 
 cdef class MasterParams(Frozen):
@@ -48,3 +51,11 @@ cdef class SlaveOutput(Frozen):
     cdef readonly object cmd_seq, cmd_stamp_ns, cmd_epoch, flags
 
 cpdef double _clip(double v, double limit)
+
+cpdef str check_feedback(MasterCoreState state, epoch, seq, q, dq, t_ns)
+cpdef tuple master_receive(MasterCoreState state, epoch, seq, cmd_seq, q, dq, t_ns=*)
+cpdef tuple master_step(MasterParams params, MasterCoreState state, q_m, dq_m, tau_hand)
+cpdef str check_command(SlaveParams params, SlaveCoreState state, AppliedCommand cmd, t_ns)
+cpdef tuple slave_receive(SlaveParams params, SlaveCoreState state, AppliedCommand cmd, t_ns)
+cpdef SlaveCoreState slave_apply(SlaveCoreState state, AppliedCommand cmd, t_ns)
+cpdef tuple slave_step(SlaveParams params, SlaveCoreState state, t_ns, q, dq)

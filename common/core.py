@@ -20,8 +20,8 @@ cancels only the device's own dynamics and the operator drives the nominal linea
 
 from __future__ import annotations
 
-import heapq
 import math
+from heapq import heappop, heappush
 from typing import Any
 
 from common.controllers import (
@@ -33,7 +33,7 @@ from common.controllers import (
     Gains,
 )
 from common.dob import DobParams, DobState, dob_init, dob_step
-from common.frozen import Frozen
+from common.frozen import Frozen, Int
 from common.messages import FEEDBACK_FLAG_TORQUE_LIMITED, FEEDBACK_FLAG_WATCHDOG_HOLD, NO_SEQ
 
 Pair = tuple[float, float]
@@ -89,7 +89,7 @@ class PlayoutBuffer:
         """Scheduled local release time of ``seq`` (requires one arrival). [ns]"""
         return self.base_ns + seq * self.period_ns + self.jitter_buffer_ns
 
-    def push(self, seq: int, item: Any, t_arrival_ns: int) -> None:
+    def push(self, seq: Int, item: Any, t_arrival_ns: Int) -> None:
         """Hold ``item`` (sequence number ``seq``) that arrived at ``t_arrival_ns``."""
         offset = t_arrival_ns - seq * self.period_ns
         if self.base_ns is None:
@@ -101,9 +101,9 @@ class PlayoutBuffer:
         elif offset < self.base_ns - self.jitter_buffer_ns:
             self.reanchors += 1
             self.base_ns = offset
-        heapq.heappush(self._heap, (seq, len(self._heap), item))
+        heappush(self._heap, (seq, len(self._heap), item))
 
-    def pop_due(self, t_ns: int) -> Any | None:
+    def pop_due(self, t_ns: Int) -> Any | None:
         """The newest item due at ``t_ns`` (older due items are dropped), or None."""
         heap = self._heap
         out = None
@@ -113,7 +113,7 @@ class PlayoutBuffer:
         latest = t_ns - self.base_ns - self.jitter_buffer_ns
         period = self.period_ns
         while heap and heap[0][0] * period <= latest:
-            out = heapq.heappop(heap)[2]
+            out = heappop(heap)[2]
         return out
 
     def __len__(self) -> int:
@@ -219,7 +219,7 @@ def master_init(params: MasterParams, q0: Pair, dq0: Pair = ZERO) -> MasterCoreS
 
 
 def check_feedback(
-    state: MasterCoreState, epoch: int, seq: int, q: Pair, dq: Pair, t_ns: int
+    state: MasterCoreState, epoch: Int, seq: Int, q: Pair, dq: Pair, t_ns: Int
 ) -> str:
     """Why an arriving feedback must be rejected at local time ``t_ns``, or ''.
 
@@ -246,12 +246,12 @@ def check_feedback(
 
 def master_receive(
     state: MasterCoreState,
-    epoch: int,
-    seq: int,
-    cmd_seq: int,
+    epoch: Int,
+    seq: Int,
+    cmd_seq: Int,
     q: Pair,
     dq: Pair,
-    t_ns: int = 0,
+    t_ns: Int = 0,
 ) -> tuple[MasterCoreState, bool]:
     """Keep the newest valid feedback by sequence number (released by the regulator).
 
@@ -470,7 +470,7 @@ def _count(reasons: tuple[tuple[str, int], ...], reason: str) -> tuple[tuple[str
 
 
 def check_command(
-    params: SlaveParams, state: SlaveCoreState, cmd: AppliedCommand, t_ns: int
+    params: SlaveParams, state: SlaveCoreState, cmd: AppliedCommand, t_ns: Int
 ) -> str:
     """Why ``cmd`` must be rejected at local time ``t_ns``, or '' if it is valid.
 
@@ -519,7 +519,7 @@ def check_command(
 
 
 def slave_receive(
-    params: SlaveParams, state: SlaveCoreState, cmd: AppliedCommand, t_ns: int
+    params: SlaveParams, state: SlaveCoreState, cmd: AppliedCommand, t_ns: Int
 ) -> tuple[SlaveCoreState, str]:
     """Validate an arriving command; count it if rejected (it is not applied yet).
 
@@ -551,7 +551,7 @@ def slave_receive(
     return state, ""
 
 
-def slave_apply(state: SlaveCoreState, cmd: AppliedCommand, t_ns: int) -> SlaveCoreState:
+def slave_apply(state: SlaveCoreState, cmd: AppliedCommand, t_ns: Int) -> SlaveCoreState:
     """Make ``cmd`` (released by the delay regulator at ``t_ns``) the applied command.
 
     Ignored if it is not newer than the applied one of the same epoch.
@@ -596,7 +596,7 @@ class SlaveOutput(Frozen):
 
 
 def slave_step(
-    params: SlaveParams, state: SlaveCoreState, t_ns: int, q: Pair, dq: Pair
+    params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, dq: Pair
 ) -> tuple[SlaveCoreState, SlaveOutput]:
     """One slave period at local time ``t_ns`` with the measured joint state.
 

@@ -7,3 +7,5 @@ cdef class DobParams(Frozen):
 
 cdef class DobState(Frozen):
     cdef readonly tuple tau_hat, dq_prev
+
+cpdef tuple dob_step(DobParams params, DobState state, tau_applied_prev, dq)

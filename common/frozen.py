@@ -5,11 +5,19 @@ each module declares them as extension types with read-only C fields, which are 
 times cheaper to build and read than NamedTuples; this base gives them what the
 NamedTuples gave: ``_replace``, field-wise ``==`` and a readable ``repr``. Subclasses list
 their fields in ``_fields`` in ``__init__`` order.
+
+The step functions themselves are declared ``cpdef`` in those ``.pxd`` files, so that the
+compiled modules call each other in C; they stay ordinary functions for Python callers.
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+# Integer arguments of the compiled step functions are annotated with this alias of int:
+# Cython reads a bare ``int`` annotation as a type that their .pxd declarations cannot
+# repeat, and leaves an alias alone (a Python object, exactly as in the source).
+Int = int
 
 
 class Frozen:

@@ -36,6 +36,8 @@ cdef class Pantograph(Robot):
     cdef public tuple _a
     cdef public object _q, _v, _acc, _home_q
     cdef double[::1] _q_view, _v_view, _acc_view
+    cdef double _fk_t1, _fk_t5
+    cdef Ten _fk_last
 
     cpdef Ten _fk(self, double t1, double t5)
     cpdef Six _rates(

@@ -805,6 +805,10 @@ class Pantograph(Robot):
         self._q_view = self._q
         self._v_view = self._v
         self._acc_view = self._acc
+        # The last _fk evaluation: the simulator asks for the master's handle Jacobian
+        # and then steps its dynamics at the same angles.
+        self._fk_t1 = self._fk_t5 = math.nan
+        self._fk_last = (0.0,) * 10
         self._home_q = self.inverse_kinematics(np.array((-0.5 * p.a5_m, self._home_y())))
 
     # ----- kinematics -------------------------------------------------------------------
@@ -846,6 +850,8 @@ class Pantograph(Robot):
         Returns:
             (c1, s1, c5, s5, x3, e2x, e2y, e3x, e3y, y3) with e2, e3 the distal unit vectors.
         """
+        if t1 == self._fk_t1 and t5 == self._fk_t5:
+            return self._fk_last
         # Annotated locals are C doubles when the module is compiled (setup.py).
         a1: float
         a2: float
@@ -877,7 +883,9 @@ class Pantograph(Robot):
         y3 = y2 + bd * dy - hd * dx
         e2x, e2y = (x3 - x2) / a2, (y3 - y2) / a2
         e3x, e3y = (x3 - x4) / a3, (y3 - y4) / a3
-        return (c1, s1, c5, s5, x3, e2x, e2y, e3x, e3y, y3)
+        self._fk_last = (c1, s1, c5, s5, x3, e2x, e2y, e3x, e3y, y3)
+        self._fk_t1, self._fk_t5 = t1, t5
+        return self._fk_last
 
     def _rates(
         self,

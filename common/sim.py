@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import gc
 import time
-from array import array
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -233,8 +232,8 @@ def run(
         tau_dis_s=s_col("tau_dis_s"),
         cmd_seq=sr[:, SLAVE_COLUMNS.index("cmd_seq")].astype(np.int64),
         fb_flags=sr[:, SLAVE_COLUMNS.index("fb_flags")].astype(np.int64),
-        m2s_delivered=np.array(periods.m2s_delivered, dtype=np.int64).reshape(-1, 2),
-        s2m_delivered=np.array(periods.s2m_delivered, dtype=np.int64).reshape(-1, 2),
+        m2s_delivered=periods.m2s_delivered,
+        s2m_delivered=periods.s2m_delivered,
         m2s_delay_ns=np.array(periods.m2s_delay_ns, dtype=np.int64),
         s2m_delay_ns=np.array(periods.s2m_delay_ns, dtype=np.int64),
         rejected_commands=periods.rejected_commands,
@@ -258,8 +257,8 @@ class _Periods(NamedTuple):
     slave: np.ndarray  # (n, SLAVE_COLUMNS)
     m2s_delay_ns: np.ndarray  # drawn delay per command (-1: lost) [ns]
     s2m_delay_ns: np.ndarray
-    m2s_delivered: array  # release_ns, seq, ... [ns]
-    s2m_delivered: array
+    m2s_delivered: np.ndarray  # (M, 2): release_ns [ns], seq
+    s2m_delivered: np.ndarray
     last_cmd_flags: int
     rejected_commands: int
     diverged: bool
@@ -361,8 +360,12 @@ def _periods(
     sv: cython.double[:, ::1] = s_rec  # noqa: F821
     m2s_delay_view: cython.longlong[::1] = m2s_delay  # noqa: F821
     s2m_delay_view: cython.longlong[::1] = s2m_delay  # noqa: F821
-    m2s_deliv = array("q")  # release_ns, seq, ...
-    s2m_deliv = array("q")
+    # Deliveries (release_ns, seq): a message arrives at most twice (once duplicated).
+    m2s_deliv = np.zeros((2 * n, 2), dtype=np.int64)
+    s2m_deliv = np.zeros((2 * n, 2), dtype=np.int64)
+    m2s_deliv_view: cython.longlong[:, ::1] = m2s_deliv  # noqa: F821
+    s2m_deliv_view: cython.longlong[:, ::1] = s2m_deliv  # noqa: F821
+    n_m2s = n_s2m = 0
     last_flags = 0
     x_ref_all = reference.x_m.tolist()
     dx_ref_all = reference.dx_m_s.tolist()
@@ -381,7 +384,9 @@ def _periods(
             dqs = (dqs0, dqs1)
             # ---- slave station
             for release_ns, cmd in line_m2s.pop_due_entries(t_ns):
-                m2s_deliv.extend((release_ns, cmd.seq))
+                m2s_deliv_view[n_m2s, 0] = release_ns
+                m2s_deliv_view[n_m2s, 1] = cmd.seq
+                n_m2s += 1
                 ss, reason = slave_receive(sp, ss, cmd, t_ns)
                 if not reason:
                     playout_s.push(cmd.seq, cmd, t_ns)
@@ -398,7 +403,9 @@ def _periods(
             # ---- master station
             for release_ns, fb in line_s2m.pop_due_entries(t_ns):
                 seq, _, fq, fdq = fb
-                s2m_deliv.extend((release_ns, seq))
+                s2m_deliv_view[n_s2m, 0] = release_ns
+                s2m_deliv_view[n_s2m, 1] = seq
+                n_s2m += 1
                 if check_feedback(ms, SIM_EPOCH, seq, fq, fdq, t_ns):
                     ms = ms._replace(rejected=ms.rejected + 1)
                 else:
@@ -495,8 +502,8 @@ def _periods(
         s_rec[:n_done],
         m2s_delay[:n_done],
         s2m_delay[:n_done],
-        m2s_deliv,
-        s2m_deliv,
+        m2s_deliv[:n_m2s].copy(),
+        s2m_deliv[:n_s2m].copy(),
         last_flags,
         ss.rejected,
         diverged,

@@ -16,3 +16,5 @@ cpdef (double, double, double, double) _joint_step(
     double beta, double gamma, double delta, double p_hat, double eta, double p_e,
     double w_e, double u, double p_d, double w_d
 )
+
+cpdef SmoState smo_step(SmoParams params, SmoState state, u, p_d, w_d)
