@@ -354,7 +354,7 @@ class ChannelState(Frozen):
         ar1_last_ns: int | None = None,
         ge_bad: bool = False,
         last_release_ns: int | None = None,
-        drawn: int = 0,
+        drawn: Int = 0,
     ) -> None:
         self.start_ns = start_ns
         self.ar1_last_s = ar1_last_s

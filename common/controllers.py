@@ -40,7 +40,7 @@ import math
 from typing import Any, NamedTuple
 
 from common.errors import UserError
-from common.frozen import Frozen
+from common.frozen import Frozen, Int
 from common.messages import COMMAND_FLAG_SLAVE_DOB as FLAG_SLAVE_DOB
 from common.smo import SmoParams, SmoState, smo_init, smo_params, smo_step, zoh_coefficients
 
@@ -73,13 +73,13 @@ class ControlInput(Frozen):
 
     def __init__(
         self,
-        k: int,
+        k: Int,
         q_m: Pair,
         dq_m: Pair,
         p_d: Pair,
         w_d: Pair,
-        fb_cmd_seq: int,
-        fb_seq: int = -1,
+        fb_cmd_seq: Int,
+        fb_seq: Int = -1,
     ) -> None:
         self.k = k  # master step index, also the command's seq
         self.q_m = q_m  # master joint position [rad]
@@ -104,7 +104,7 @@ class ControlOutput(Frozen):
         dq_ref: Pair,
         kp: Pair,
         kd: Pair,
-        flags: int,
+        flags: Int,
         tau_master: Pair,
         p_est: Pair,
         w_est: Pair,

@@ -158,24 +158,23 @@ class MasterCoreState(Frozen):
 
     def __init__(
         self,
-        k: int,
+        k: Int,
         ctrl: ControllerState,
         dob: DobState,
         tau_total_prev: Pair,
-        fb_seq: int,
-        fb_epoch: int,
+        fb_seq: Int,
+        fb_epoch: Int,
         p_d: Pair,
         w_d: Pair,
-        fb_cmd_seq: int,
-        rejected: int,
-        fb_time_ns: int = 0,
+        fb_cmd_seq: Int,
+        rejected: Int,
+        fb_time_ns: Int = 0,
     ) -> None:
         self.k = k  # next command seq
         self.ctrl = ctrl
         self.dob = dob
-        self.tau_total_prev = (
-            tau_total_prev  # motor + sensed operator torque during the last period [N m]
-        )
+        # motor + sensed operator torque during the last period [N m]
+        self.tau_total_prev = tau_total_prev
         self.fb_seq = fb_seq  # seq of the newest feedback accepted (-1: none)
         self.fb_epoch = fb_epoch
         self.p_d = p_d  # newest delayed slave position [rad]
@@ -358,8 +357,8 @@ class SlaveParams(Frozen):
         dob: DobParams,
         hold_gains: Gains,
         torque_limit_nm: float,
-        watchdog_ns: int,
-        max_command_age_ns: int,
+        watchdog_ns: Int,
+        max_command_age_ns: Int,
         max_command_torque_nm: float,
         max_command_angle_rad: float,
     ) -> None:
@@ -379,15 +378,15 @@ class AppliedCommand(Frozen):
 
     def __init__(
         self,
-        epoch: int,
-        seq: int,
-        stamp_ns: int,
+        epoch: Int,
+        seq: Int,
+        stamp_ns: Int,
         tau: Pair,
         q_ref: Pair,
         dq_ref: Pair,
         kp: Pair,
         kd: Pair,
-        flags: int,
+        flags: Int,
     ) -> None:
         self.epoch = epoch
         self.seq = seq
@@ -418,14 +417,14 @@ class SlaveCoreState(Frozen):
 
     def __init__(
         self,
-        k: int,
+        k: Int,
         dob: DobState,
         tau_prev: Pair,
         cmd: AppliedCommand | None,
-        cmd_received_ns: int,
+        cmd_received_ns: Int,
         holding: bool,
         q_hold: Pair,
-        rejected: int,
+        rejected: Int,
         reject_reasons: tuple[tuple[str, int], ...],
         transit_min_ns: int | None = None,
     ) -> None:
@@ -582,10 +581,10 @@ class SlaveOutput(Frozen):
         self,
         tau: Pair,
         tau_dis_hat: Pair,
-        cmd_seq: int,
-        cmd_stamp_ns: int,
-        cmd_epoch: int,
-        flags: int,
+        cmd_seq: Int,
+        cmd_stamp_ns: Int,
+        cmd_epoch: Int,
+        flags: Int,
     ) -> None:
         self.tau = tau  # motor torque to apply [N m]
         self.tau_dis_hat = tau_dis_hat  # DOB estimate [N m]

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 
-from common.frozen import Frozen
+from common.frozen import Frozen, Int
 
 Pair = tuple[float, float]
 
@@ -61,7 +61,7 @@ class SmoParams(Frozen):
         slope_c: float,
         K: Pair,
         boundary_layer: float,
-        switching_sign: int,
+        switching_sign: Int,
         dt_s: float,
         alpha: Pair,
         beta: Pair,
