@@ -540,7 +540,9 @@ def draw_detailed(
     ge_bad = state.ge_bad
     lost = replay_lost
     loss = profile.loss
-    if isinstance(loss, BernoulliLoss):
+    if loss is None:
+        pass
+    elif isinstance(loss, BernoulliLoss):
         lost = float(rngs.loss.random()) < loss.probability or lost
     elif isinstance(loss, GilbertElliottLoss):
         u_loss, u_move = rngs.loss.random(2)

@@ -164,6 +164,8 @@ def run(
     if dur <= 0.0:
         dur = reference.duration_s
     n = int(round(dur / dt))
+    if n < 1:
+        raise UserError(f"duration {dur:g} s is shorter than one loop period ({dt:g} s)")
 
     bounds = (delay_upper_bound_s(m2s), delay_upper_bound_s(s2m))
     mp = master_params(config, bounds)
@@ -377,7 +379,7 @@ def _periods(
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        k = 0
+        k: cython.Py_ssize_t = 0  # noqa: F821
         for k in range(n):
             t_ns = k * dt_ns
             qs = (qs0, qs1)

@@ -188,6 +188,7 @@ def test_config_file_and_set_reach_parameters(tmp_path):
         ["--seed", "-3"],
         ["--duration-s", "0"],
         ["--duration-s", "nan"],
+        ["--duration-s", "0.0004"],  # shorter than one 1 ms period
         ["--set", "pd.nope=1"],
         ["--set", "pd.zeta=abc"],
         ["--set", "pd.zeta=-1"],
