@@ -86,9 +86,8 @@ class ControlInput(Frozen):
         self.dq_m = dq_m  # master joint velocity [rad/s]
         self.p_d = p_d  # newest delayed slave position [rad]
         self.w_d = w_d  # newest delayed slave velocity [rad/s]
-        self.fb_cmd_seq = (
-            fb_cmd_seq  # seq of the command the slave applied when p_d was sampled (-1: none)
-        )
+        # seq of the command the slave applied when p_d was sampled (-1: none)
+        self.fb_cmd_seq = fb_cmd_seq
         self.fb_seq = fb_seq  # seq of the newest feedback received (-1: none yet)
 
 

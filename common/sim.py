@@ -236,8 +236,8 @@ def run(
         fb_flags=sr[:, SLAVE_COLUMNS.index("fb_flags")].astype(np.int64),
         m2s_delivered=periods.m2s_delivered,
         s2m_delivered=periods.s2m_delivered,
-        m2s_delay_ns=np.array(periods.m2s_delay_ns, dtype=np.int64),
-        s2m_delay_ns=np.array(periods.s2m_delay_ns, dtype=np.int64),
+        m2s_delay_ns=periods.m2s_delay_ns,
+        s2m_delay_ns=periods.s2m_delay_ns,
         rejected_commands=periods.rejected_commands,
         diverged=periods.diverged,
     )
@@ -252,7 +252,7 @@ def run(
 
 
 class _Periods(NamedTuple):
-    """What :func:`_periods` recorded (flat buffers, see MASTER_COLUMNS, SLAVE_COLUMNS)."""
+    """What :func:`_periods` recorded (rows laid out as MASTER_COLUMNS, SLAVE_COLUMNS)."""
 
     n: int  # periods simulated
     master: np.ndarray  # (n, MASTER_COLUMNS)
@@ -432,7 +432,7 @@ def _periods(
             m2s_delay_view[k] = -1 if res.lost else res.delay_ns[0]
             for release_ns in res.release_ns:
                 line_m2s.push(release_ns, cmd)
-            # ---- records (MASTER_COLUMNS, SLAVE_COLUMNS)
+            # ---- records: mv[k, i] is column i of MASTER_COLUMNS, sv[k, i] of SLAVE_COLUMNS
             pe, we, pd, tm, td = c.p_est, c.w_est, ms.p_d, mo.tau_motor, mo.tau_dis_hat
             u, qr, kp, kd = c.tau, c.q_ref, c.kp, c.kd
             mv[k, 0] = qm0
