@@ -124,6 +124,7 @@ def make_reference(
     lead_s: float = 1.0,
     hold_s: float = 6.0,
     scale: float = 1.0,
+    max_samples: int | None = None,
 ) -> Reference:
     """Sample a reference for ``robot`` (needs ``workspace_box_m`` and ``inverse_kinematics``).
 
@@ -135,6 +136,8 @@ def make_reference(
         lead_s: still time before the motion. [s]
         hold_s: still time after the motion. [s]
         scale: size relative to the default (fills 60 % of the workspace box height). [-]
+        max_samples: sample only the first this many (a run shorter than the reference);
+            each sample is computed on its own, so they equal those of the whole reference.
 
     Raises:
         UserError: unknown kind, or a point outside the reachable workspace.
@@ -143,6 +146,8 @@ def make_reference(
     cx, cy = 0.5 * (x_min + x_max), 0.5 * (y_min + y_max)
     size = _SHAPE_FILL * scale * min(y_max - y_min, x_max - x_min)
     n = int(round((lead_s + draw_s + hold_s) / dt_s)) + 1
+    if max_samples is not None:
+        n = max(1, min(n, max_samples))
     t = np.arange(n) * dt_s
     if kind == "five":
         strokes = [

@@ -137,8 +137,10 @@ def slave_params(config: Config) -> SlaveParams:
     )
 
 
-def reference_from_config(config: Config, robot: Robot) -> Reference:
-    """The operator reference of the run, sampled at the loop rate."""
+def reference_from_config(
+    config: Config, robot: Robot, max_samples: int | None = None
+) -> Reference:
+    """The operator reference of the run, sampled at the loop rate (see make_reference)."""
     r = config.reference
     return make_reference(
         config.run.reference,
@@ -148,6 +150,7 @@ def reference_from_config(config: Config, robot: Robot) -> Reference:
         lead_s=r.lead_s,
         hold_s=r.hold_s,
         scale=r.scale,
+        max_samples=max_samples,
     )
 
 

@@ -159,11 +159,15 @@ def run(
     dt = config.run.dt_s
     master_robot = device_robot(config, "master")
     slave_robot = device_robot(config, "slave")
-    reference = reference_from_config(config, master_robot)
     dur = duration_s if duration_s is not None else config.run.duration_s
-    if dur <= 0.0:
+    if dur > 0.0:
+        n = int(round(dur / dt))
+        # A run shorter than the reference needs only its first n samples.
+        reference = reference_from_config(config, master_robot, max_samples=n)
+    else:
+        reference = reference_from_config(config, master_robot)
         dur = reference.duration_s
-    n = int(round(dur / dt))
+        n = int(round(dur / dt))
     if n < 1:
         raise UserError(f"duration {dur:g} s is shorter than one loop period ({dt:g} s)")
 

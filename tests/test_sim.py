@@ -9,6 +9,7 @@ from common.channel import parse_profile_argument
 from common.cli import compare_main, sim_main
 from common.config import resolve
 from common.logread import iter_records, read_metadata
+from common.setup import device_robot, reference_from_config
 from common.sim import run
 from common.simlog import summarize
 
@@ -290,3 +291,16 @@ def test_recorded_delays_replay_the_run_exactly(tmp_path):
         assert a[key] == b[key]
     # messages still in flight when the log ends have no recorded delay: replayed as lost
     assert b["m2s_delay"]["lost"] >= a["m2s_delay"]["lost"] > 0
+
+
+@pytest.mark.parametrize("kind", ["five", "circle", "step"])
+def test_short_run_samples_the_start_of_the_same_reference(kind):
+    """A run shorter than the reference samples only its start, with the same values."""
+    cfg = resolve(None, [], reference=kind)
+    robot = device_robot(cfg, "master")
+    full = reference_from_config(cfg, robot)
+    head = reference_from_config(cfg, robot, max_samples=4000)
+    assert len(head.x_m) == 4000 < len(full.x_m)
+    for name in ("x_m", "dx_m_s", "q_rad"):
+        assert np.array_equal(getattr(head, name), getattr(full, name)[:4000])
+    assert head.motion_end_s == full.motion_end_s
