@@ -5,7 +5,7 @@ Everything else about the package is in ``pyproject.toml``. The modules in
 cores, channel, simulator loop) are plain Python; when Cython and a C compiler are present
 they are also compiled to extension modules, which the import system prefers, with the C
 types declared in the ``.pxd`` beside each. Same source, same results (``-ffp-contract=off``
-keeps the floating-point operations those of the source), about 2.7x faster
+keeps the floating-point operations those of the source), about 2.5x faster
 (benchmarks/bench_sim.py). Without a compiler the build warns and the package runs as
 pure Python; ``TELEOP_PURE_PYTHON=1`` at build time skips the
 compilation, at run time ignores compiled modules (see :mod:`common.accel`).
