@@ -76,24 +76,24 @@ def _is_stale(name: str, src: str) -> bool:
     return source_digest(src) != _built_digests().get(name)
 
 
-def stale_extensions() -> list[str]:
-    """Modules with an extension compiled from another version of their source."""
-    out = []
+def _extension_states() -> dict[str, str]:
+    """For each hot module with a source: ``current``, ``stale`` or ``missing`` extension."""
+    out = {}
     for name in COMPILED_MODULES:
         src, exts = _paths(name)
-        if exts and os.path.exists(src) and _is_stale(name, src):
-            out.append(name)
+        if os.path.exists(src):
+            out[name] = "missing" if not exts else ("stale" if _is_stale(name, src) else "current")
     return out
+
+
+def stale_extensions() -> list[str]:
+    """Modules with an extension compiled from another version of their source."""
+    return [name for name, state in _extension_states().items() if state == "stale"]
 
 
 def _unusable_extensions() -> list[str]:
     """Hot modules whose extension is missing or stale (empty: the compiled set is usable)."""
-    out = []
-    for name in COMPILED_MODULES:
-        src, exts = _paths(name)
-        if os.path.exists(src) and (not exts or _is_stale(name, src)):
-            out.append(name)
-    return out
+    return [name for name, state in _extension_states().items() if state != "current"]
 
 
 class _SourceWhenStale(importlib.abc.MetaPathFinder):

@@ -85,10 +85,6 @@ class PlayoutBuffer:
         self.base_ns = None
         self._heap.clear()
 
-    def release_ns(self, seq: int) -> int:
-        """Scheduled local release time of ``seq`` (requires one arrival). [ns]"""
-        return self.base_ns + seq * self.period_ns + self.jitter_buffer_ns
-
     def push(self, seq: Int, item: Any, t_arrival_ns: Int) -> None:
         """Hold ``item`` (sequence number ``seq``) that arrived at ``t_arrival_ns``."""
         offset = t_arrival_ns - seq * self.period_ns
@@ -109,7 +105,8 @@ class PlayoutBuffer:
         out = None
         if not heap:
             return out
-        # release_ns(seq) <= t_ns, with the constant part moved to the right-hand side
+        # base + seq * period + jitter_buffer <= t_ns (the release rule above), with the
+        # constant part moved to the right-hand side
         latest = t_ns - self.base_ns - self.jitter_buffer_ns
         period = self.period_ns
         while heap and heap[0][0] * period <= latest:

@@ -24,14 +24,16 @@ compiled = pytest.mark.skipif(
 )
 
 
-def _sim(tmp: Path, name: str, args: list[str], env: dict[str, str]) -> tuple[dict, bytes]:
+def _sim(
+    tmp: Path, name: str, args: list[str], env: dict[str, str], cwd: Path = ROOT
+) -> tuple[dict, bytes]:
     summary, log = tmp / f"{name}.json", tmp / f"{name}.mcap"
     proc = subprocess.run(
         [sys.executable, "-m", "common.cli", *args, "--summary", str(summary), "--mcap", str(log)],
         capture_output=True,
         text=True,
         env=env,
-        cwd=ROOT,
+        cwd=cwd,
         timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
@@ -106,16 +108,8 @@ def test_extension_built_from_another_source_is_not_used(tmp_path, edited_file):
     assert stale == [module]
     assert f"{module}: not compiled from the current source" in proc.stderr
     # a run from the sources still works
-    proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", "--duration-s", "0.5", "--summary", "s.json"],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tmp_path,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert json.loads((tmp_path / "s.json").read_text())["hot_path"] == "pure"
+    summary, _ = _sim(tmp_path, "stale", ["--duration-s", "0.5"], env, cwd=tmp_path)
+    assert summary["hot_path"] == "pure"
     # without the build's record nothing compiled is trusted
     (pkg / accel.BUILT_SOURCES_FILE).unlink()
     edited.write_text(edited.read_text().replace("\n# EDITED_AFTER_BUILD\n", ""))
