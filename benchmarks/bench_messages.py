@@ -10,13 +10,13 @@ import timeit
 
 import numpy as np
 
-from common.messages import MESSAGE_TYPES, Command
-from common.recorder import Recorder, ThreadedRecorder
+from common.messages import MESSAGE_TYPES, Command, spec_of
+from plumbing.recorder import Recorder, ThreadedRecorder
 
 
 def sample(cls, rng):
     values = {}
-    for name, ros2 in cls.SPEC.fields:
+    for name, ros2 in spec_of(cls).fields:
         if ros2 == "float64[2]":
             values[name] = tuple(float(x) for x in rng.normal(size=2))
         else:

@@ -22,7 +22,8 @@ import time
 import numpy as np
 import zenoh
 
-from common.channel import delay_moments, parse_delay_spec
+from common.channel.models import delay_moments
+from common.channel.spec import parse_delay_spec
 from netem.probe import Receiver, client_session, free_port, paced_publish, relay
 from netem.relay import ADMIN_KEY
 

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from common.messages import Command, Feedback, MasterState, SlaveState, keys
-from common.recorder import Recorder
+from plumbing.recorder import Recorder
 
 DELAY_NS = 500_000_000
 PERIOD_NS = 1_000_000

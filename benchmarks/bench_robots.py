@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.robots import PantographParams, Robot, ScaraParams, make_robot
+from common.model.robots import PantographParams, Robot, ScaraParams, make_robot
 
 DT_S = 1e-3  # [s]
 

@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common.channel import delay_moments, parse_delay_spec
+from common.channel.models import delay_moments
+from common.channel.spec import parse_delay_spec
 from netem.probe import PROBE, client_session, free_port, relay
 from netem.relay import ADMIN_KEY
 

@@ -15,10 +15,10 @@ import tempfile
 import time
 
 from common.accel import build_mode
-from common.channel import parse_profile_argument
+from common.channel.spec import parse_profile_argument
 from common.config import METHODS, resolve
 from common.sim import run
-from common.simlog import write_mcap
+from plumbing.recorder import Recorder, SimSink
 
 
 def main() -> None:
@@ -42,8 +42,9 @@ def main() -> None:
             sim_s = result.log.n * result.log.dt_s
             with tempfile.TemporaryDirectory() as d:
                 t0 = time.process_time()
-                write_mcap(result, os.path.join(d, "r.mcap"))
-                mcap_s = time.process_time() - t0
+                with Recorder(os.path.join(d, "r.mcap")) as rec:
+                    run(cfg, m2s, s2m, duration_s=args.duration_s, sink=SimSink(rec))
+                mcap_s = time.process_time() - t0 - best
             print(
                 f"{robot:11s} {method:7s} {sim_s / best:8.1f} {best / result.log.n * 1e6:8.1f} "
                 f"{sim_s / (best + mcap_s):8.1f}"

@@ -25,7 +25,7 @@ def main() -> int:
         cmd = [
             sys.executable,
             "-m",
-            "master_station.demo",
+            "tools.demo",
             "--out",
             str(out),
             "--listen",

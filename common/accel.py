@@ -26,15 +26,20 @@ import sys
 import warnings
 from types import ModuleType
 
-# Compiled in this order; the simulator loop calls all of them every period.
+# The modules the simulator loop (and a station period) runs every period; setup.py
+# compiles them, tools/pxdgen.py derives their declarations.
 COMPILED_MODULES = (
-    "common.frozen",
-    "common.robots",
-    "common.dob",
-    "common.smo",
-    "common.controllers",
-    "common.core",
-    "common.channel",
+    "common.messages",
+    "common.model.robots",
+    "common.control.operator",
+    "common.model.devices",
+    "common.control.dob",
+    "common.control.smo",
+    "common.control.controllers",
+    "common.channel.models",
+    "common.station.playout",
+    "common.station.slave",
+    "common.station.master",
     "common.sim",
 )
 PURE_ENV = "TELEOP_PURE_PYTHON"
@@ -57,7 +62,7 @@ def source_digest(py_path: str) -> str:
 
 def _paths(name: str) -> tuple[str, list[str]]:
     """Source path and existing extension paths of a module of this package."""
-    stem = os.path.join(_HERE, name.rsplit(".", 1)[1])
+    stem = os.path.join(_HERE, *name.split(".")[1:])
     exts = [stem + s for s in importlib.machinery.EXTENSION_SUFFIXES if os.path.exists(stem + s)]
     return stem + ".py", exts
 
@@ -65,7 +70,7 @@ def _paths(name: str) -> tuple[str, list[str]]:
 @functools.cache
 def _built_digests() -> dict[str, str]:
     try:
-        with open(os.path.join(_HERE, BUILT_SOURCES_FILE)) as f:
+        with open(os.path.join(_HERE, BUILT_SOURCES_FILE), encoding="utf-8") as f:
             return dict(json.load(f))
     except (OSError, ValueError, TypeError):
         return {}

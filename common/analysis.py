@@ -1,10 +1,11 @@
 """Pure computations over decoded teleop logs: tracking metrics, realized delays, traces.
 
 Everything here takes decoded messages or arrays and returns numbers; no file, clock or
-socket (``common.replay_cli`` reads the MCAP files and feeds these accumulators).
+socket (``teleop-replay``, :mod:`tools.replay`, reads the MCAP files and feeds these
+accumulators).
 
-* :class:`TrackingCollector`: the ``teleop-sim`` summary metrics (``common.metrics``,
-  reference notes section 11) from ``MasterState`` / ``SlaveState`` rows. Up to
+* :class:`TrackingCollector`: the ``teleop-sim`` summary metrics (:mod:`common.metrics`)
+  from ``MasterState`` / ``SlaveState`` rows. Up to
   ``exact_limit`` slave periods it keeps compact columns and calls
   :func:`common.metrics.tracking_metrics` on them, which is bit-for-bit the simulator's
   summary (same arrays, same function). Beyond that it switches to a streaming mode with
@@ -17,7 +18,7 @@ socket (``common.replay_cli`` reads the MCAP files and feeds these accumulators)
   messages in flight.
 * :func:`sim_delay_trace` / :func:`station_delay_trace`: the per-message delay sequence a
   run experienced, in the simulator's message indexing, for ``teleop-replay resim``;
-  :func:`trace_profile` turns it into a :class:`common.channel.ChannelProfile` that
+  :func:`trace_profile` turns it into a :class:`common.channel.models.ChannelProfile` that
   ``common.sim.run`` replays message by message.
 """
 
@@ -32,17 +33,19 @@ from typing import Any
 
 import numpy as np
 
-from common.channel import (
+from common.channel.models import (
     ChannelProfile,
     ChannelRngs,
     ChannelState,
     ReplayDelay,
     TraceDelay,
+    delay_moments,
     draw_detailed,
 )
+from common.channel.spec import profile_from_dict
 from common.metrics import STABLE_MAX_ERROR_RAD, tracking_metrics
+from common.units import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 #: Histogram bin width of realized delays [ns] (percentile resolution).
 DELAY_BIN_NS = 10_000
 #: Histogram range [ns]; larger delays go to an exact overflow list.
@@ -518,11 +521,9 @@ class DelayAccumulator:
 
 
 def profile_moments(profile_desc: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Configured mean/std of a profile description (``common.channel.describe``)."""
+    """Configured mean/std of a profile description (``common.channel.spec.describe``)."""
     if not profile_desc:
         return {}
-    from common.channel import delay_moments, profile_from_dict  # noqa: PLC0415
-
     try:
         prof = profile_from_dict(profile_desc)
     except Exception:  # foreign or newer description: show the spec only
@@ -536,8 +537,10 @@ def redraw_delays(
 ) -> np.ndarray:
     """The drawn delay per message of a simulator run (``SimLog.m2s_delay_ns``), -1 if lost.
 
-    The simulator draws one message per period at ``k * dt_ns`` from streams seeded by
-    the run seed, independent of the control, so the same calls give the same numbers.
+    A log holds the draws of the messages that were released (``RelayRecord``), not of
+    those still in flight when the run ended; the simulator draws one message per period
+    at ``k * dt_ns`` from streams seeded by the run seed, independent of the control, so
+    the same calls give all of them again.
     """
     rngs = ChannelRngs.from_seed(seed, direction, pair)
     state = ChannelState()
@@ -652,7 +655,7 @@ def station_delay_trace(
 def trace_profile(trace: DelayTrace, bound_s: float | None = None) -> ChannelProfile:
     """A profile that replays ``trace`` message by message in ``common.sim.run``.
 
-    A ``common.channel.ReplayDelay``: message ``n`` gets its recorded delay, lost messages
+    A ``common.channel.models.ReplayDelay``: message ``n`` gets its recorded delay, lost messages
     (-1) are lost again, and the delay bound (which tunes the controllers) is the recorded
     run's.
 
@@ -729,80 +732,6 @@ def compare_outputs(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) ->
     return out
 
 
-# --------------------------------------------------------------------------- slave replay
-
-
-class SlaveRejections:
-    """Re-run the slave's receive path of a simulator log to count rejected commands.
-
-    ``common.simlog`` records ``SlaveState.rejected_total = 0``; the simulator's summary
-    key ``rejected_commands`` is the slave core's counter. The receive path
-    (``slave_receive`` -> ``PlayoutBuffer`` -> ``slave_apply`` -> ``slave_step``) depends
-    only on the delivered commands and the logged joint state, so running the same
-    functions on the logged inputs gives the same count.
-    """
-
-    def __init__(self, config: Any) -> None:
-        """Start from the slave state of a run of ``config`` (a ``common.config.Config``)."""
-        from common.core import PlayoutBuffer, slave_init  # noqa: PLC0415
-        from common.setup import slave_params  # noqa: PLC0415
-
-        self.sp = slave_params(config)
-        self.dt_ns = round(config.run.dt_s * NS_PER_S)
-        self.playout = PlayoutBuffer(self.dt_ns, round(config.receiver.jitter_buffer_s * NS_PER_S))
-        self._q0: tuple[float, float] | None = None
-        self.ss: Any = None
-        self._init = slave_init
-        self.deliveries: deque[tuple[int, Any]] = deque()
-        self.states: deque[tuple[int, tuple[float, float], tuple[float, float]]] = deque()
-
-    def delivered(self, t_ns: int, cmd: Any) -> None:
-        """A ``Command`` delivered at ``t_ns``."""
-        from common.core import AppliedCommand  # noqa: PLC0415
-
-        ac = AppliedCommand(
-            cmd.epoch,
-            cmd.seq,
-            cmd.stamp_ns,
-            cmd.tau_nm,
-            cmd.q_ref_rad,
-            cmd.dq_ref_rad_s,
-            cmd.kp_nm_per_rad,
-            cmd.kd_nms_per_rad,
-            cmd.flags,
-        )
-        self.deliveries.append((t_ns, ac))
-        self._run(t_ns - 1)
-
-    def state(self, t_ns: int, q: tuple[float, float], dq: tuple[float, float]) -> None:
-        """A ``SlaveState`` at period time ``t_ns``."""
-        self.states.append((t_ns, q, dq))
-        self._run(t_ns - 1)
-
-    def _run(self, up_to_ns: int | None) -> None:
-        """Process periods strictly before ``up_to_ns`` (ties may still be in flight)."""
-        from common.core import slave_apply, slave_receive, slave_step  # noqa: PLC0415
-
-        while self.states and (up_to_ns is None or self.states[0][0] <= up_to_ns):
-            t, q, dq = self.states.popleft()
-            if self.ss is None:
-                self.ss = self._init(self.sp, q)
-            while self.deliveries and self.deliveries[0][0] <= t:
-                _, ac = self.deliveries.popleft()
-                self.ss, reason = slave_receive(self.sp, self.ss, ac, t)
-                if not reason:
-                    self.playout.push(ac.seq, ac, t)
-            due = self.playout.pop_due(t)
-            if due is not None:
-                self.ss = slave_apply(self.ss, due, t)
-            self.ss, _ = slave_step(self.sp, self.ss, t, q, dq)
-
-    def result(self) -> int:
-        """Rejected commands."""
-        self._run(None)
-        return 0 if self.ss is None else int(self.ss.rejected)
-
-
 class LoopAccumulator:
     """Loop timing of a state stream (stamps and lateness), bounded memory.
 
@@ -813,9 +742,16 @@ class LoopAccumulator:
     BIN_NS = 1_000
     MAX_NS = NS_PER_S // 10
 
-    def __init__(self, period_ns: int) -> None:
-        """Create an empty accumulator for a loop of period ``period_ns`` [ns]."""
+    def __init__(self, period_ns: int, tolerance_ns: int = 500_000) -> None:
+        """Create an empty accumulator for a loop of period ``period_ns`` [ns].
+
+        Args:
+            period_ns: Nominal period. [ns]
+            tolerance_ns: A period within this of nominal is "within tolerance". [ns]
+        """
         self.period_ns = period_ns
+        self.tolerance_ns = tolerance_ns
+        self.within = 0
         self.n = 0
         self.last: int | None = None
         self.sum_dt = 0
@@ -844,6 +780,8 @@ class LoopAccumulator:
             if dt > 2 * self.period_ns:
                 self.overruns += 1
             e = abs(dt - self.period_ns)
+            if e <= self.tolerance_ns:
+                self.within += 1
             self.err_max = max(self.err_max, e)
             if e < self.MAX_NS:
                 self.err[e // self.BIN_NS] += 1
@@ -875,6 +813,8 @@ class LoopAccumulator:
                 period_error_p50_s=self._pct(self.err, self.err_big, 50),
                 period_error_p99_s=self._pct(self.err, self.err_big, 99),
                 period_error_max_s=self.err_max / NS_PER_S,
+                within_tolerance_fraction=self.within / m,
+                tolerance_s=self.tolerance_ns / NS_PER_S,
                 overruns=self.overruns,
             )
         if self.n:

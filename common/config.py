@@ -2,7 +2,8 @@
 
 Every tunable of the simulator and the stations lives here, one dataclass per concern.
 Defaults are in code; a TOML file and repeatable ``--set`` overrides change them. Unknown
-sections or keys are errors, never ignored (STYLE.md section 3).
+sections or keys are errors, never ignored. The commands read the file
+(:func:`plumbing.files.load_config`); this module parses its text.
 """
 
 from __future__ import annotations
@@ -13,14 +14,14 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
+from common.control.controllers import METHODS
 from common.errors import UserError
 
 ROBOTS = ("pantograph", "scara")
-METHODS = ("smo", "smo-dc", "pd", "plike", "cdob")
 REFERENCES = ("five", "circle", "step")
+__all__ = ["METHODS", "REFERENCES", "ROBOTS", "Config", "resolve"]
 
 
 def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
@@ -38,7 +39,7 @@ class RunConfig:
 
     # "pantograph" (the paper's experiment) or "scara" (its simulations).
     robot: str = "pantograph"
-    # Controller name, see common.controllers.METHODS.
+    # Controller name, see common.control.controllers.METHODS.
     method: str = "smo"
     # Operator reference: "five" (paper Fig. 8), "circle" or "step".
     reference: str = "five"
@@ -239,7 +240,7 @@ class ReferenceConfig:
 
 @dataclass(frozen=True)
 class ReceiverConfig:
-    """Receive policy of both stations (see common.core.PlayoutBuffer)."""
+    """Receive policy of both stations (see common.station.playout.PlayoutBuffer)."""
 
     # Delay regulator buffer on top of the minimum observed delay; 0 = newest on arrival. [s]
     jitter_buffer_s: float = 0.2
@@ -290,12 +291,12 @@ class Config:
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     safety: SlaveSafetyConfig = field(default_factory=SlaveSafetyConfig)
     receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
-    # Base (true) robot parameters, one table per robot; filled by common.robots defaults.
+    # Base (true) robot parameters, one table per robot; common.model.robots defaults.
     pantograph: Any = None
     scara: Any = None
 
     def __post_init__(self) -> None:
-        from common.robots import PantographParams, ScaraParams  # noqa: PLC0415
+        from common.model.robots import PantographParams, ScaraParams  # noqa: PLC0415
 
         if self.pantograph is None:
             object.__setattr__(self, "pantograph", PantographParams())
@@ -400,19 +401,19 @@ def apply_table(config: Config, table: dict[str, Any], source: str = "config") -
     return config
 
 
-def load_config_file(path: str | Path, config: Config | None = None) -> Config:
-    """Read a TOML configuration file on top of ``config`` (or the defaults)."""
-    config = config or Config()
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise UserError(f"cannot read config file {p}: {exc.strerror}") from None
+def parse_config_text(text: str, source: str, config: Config | None = None) -> Config:
+    """Apply the TOML text of a configuration file on top of ``config`` (or the defaults).
+
+    Args:
+        text: The file's text.
+        source: Where it came from (for error messages).
+        config: The configuration to change.
+    """
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{p}: invalid TOML: {exc}") from None
-    return apply_table(config, table, str(p))
+        raise UserError(f"{source}: invalid TOML: {exc}") from None
+    return apply_table(config or Config(), table, source)
 
 
 def apply_set(config: Config, assignment: str) -> Config:
@@ -428,10 +429,21 @@ def apply_set(config: Config, assignment: str) -> Config:
 
 
 def resolve(
-    config_file: str | None = None, sets: list[str] | None = None, **run_overrides: Any
+    config_text: str | None = None,
+    sets: list[str] | None = None,
+    *,
+    source: str = "config",
+    **run_overrides: Any,
 ) -> Config:
-    """Defaults, then the file, then ``--set`` overrides, then explicit run flags."""
-    config = load_config_file(config_file) if config_file else Config()
+    """Defaults, then a configuration file's text, then ``--set`` overrides, then run flags.
+
+    Args:
+        config_text: TOML text of a configuration file, or None.
+        sets: ``section.key=value`` overrides.
+        source: Where the text came from (for error messages).
+        **run_overrides: ``run`` fields given by flags (None = not given).
+    """
+    config = parse_config_text(config_text, source) if config_text is not None else Config()
     for assignment in sets or []:
         config = apply_set(config, assignment)
     run_changes = {k: v for k, v in run_overrides.items() if v is not None}

@@ -10,18 +10,20 @@ options), then the fields in declaration order. Every field is 8 bytes wide (``i
 XCDR1 alignment never inserts padding and one precompiled :class:`struct.Struct` packs a
 whole message.
 
-Declaring a message type: a frozen dataclass whose fields are annotated with the wire
-aliases :data:`Int64`, :data:`UInt64`, :data:`Float64`, :data:`Vec2`, decorated with
-:func:`message`. The decorator derives the field table ``[(name, ros2 type)]``, the
+Declaring a message type: a frozen record (``@cython.dataclasses.dataclass(frozen=True)``,
+see :mod:`common.records`) deriving from :class:`Message`, whose fields are annotated with
+the wire aliases :data:`Int64`, :data:`UInt64`, :data:`Float64`, :data:`Vec2`, in wire
+order. :func:`message_spec` derives the field table ``[(name, ros2 type)]``, the
 ``struct.Struct``, the ``ros2msg`` schema text and generated ``encode``/``decode``
-functions, stored in ``cls.SPEC`` (a :class:`MessageSpec`). Add the class to
-:data:`MESSAGE_TYPES` and, if it travels on a topic, to :func:`topics`.
+functions (a :class:`MessageSpec`); ``spec_of(cls)`` returns it. Add the class to
+:data:`MESSAGE_TYPES` and, if it travels on a topic, to :func:`topics`. The core builds
+these records every period (compiled: a C struct each), so the simulator and the
+stations pass the same messages.
 
 Arrays are stored as tuples of Python floats (``tuple[float, float]``): tuples keep the
-dataclass hashable and comparable, and :meth:`decode` produces them for free from
-``struct.unpack``. ``encode`` accepts any length-2 sequence of floats, including a
-numpy array of shape (2,), so a station may pass ``q`` directly; ``tuple(q)`` or
-``q.tolist()`` (about 0.2 µs) gives a value that compares equal after a round trip. Use
+record hashable and comparable, and :meth:`Message.decode` produces them. ``encode``
+accepts any length-2 sequence of floats, including a numpy array of shape (2,); ``tuple(q)``
+or ``q.tolist()`` gives a value that compares equal after a round trip. Use
 ``numpy.asarray(msg.q_rad)`` to get an array back.
 
 Decoding is strict about form and silent about meaning: a wrong Python type, a wrong
@@ -33,18 +35,18 @@ rejected by their length.
 Cost (2-vCPU VM, CPython 3.11; ``benchmarks/bench_messages.py``): encode 0.4-0.7 µs,
 decode 0.8-1.4 µs per message (Command 0.4 / 0.9 µs, MasterState 0.7 / 1.4 µs). A
 numpy array in an array field adds ≈ 0.35 µs to encode. Decoding bypasses the
-dataclass ``__init__`` (frozen dataclasses pay ``object.__setattr__`` per field) and
-fills the instance ``__dict__`` directly; constructing a message in Python costs
-1.4-2.3 µs.
+record's constructor.
 """
 
 from __future__ import annotations
 
 import struct
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import dataclass, fields
 from types import MappingProxyType
-from typing import Annotated, Any, ClassVar, TypeVar, get_args, get_origin, get_type_hints
+from typing import Annotated, Any, TypeVar
+
+import cython
 
 from common.errors import UserError
 
@@ -73,9 +75,9 @@ __all__ = [
     "UInt64",
     "Vec2",
     "by_schema_name",
-    "decode",
-    "encode",
     "keys",
+    "message_spec",
+    "spec_of",
     "topics",
     "validate_pair",
 ]
@@ -95,14 +97,13 @@ UInt64 = Annotated[int, "uint64"]
 Float64 = Annotated[float, "float64"]
 Vec2 = Annotated[tuple[float, float], "float64[2]"]
 
-# ROS 2 type -> (struct codes, Python type of the value after decoding).
-_WIRE_TYPES: Mapping[str, tuple[str, type]] = MappingProxyType(
-    {
-        "int64": ("q", int),
-        "uint64": ("Q", int),
-        "float64": ("d", float),
-        "float64[2]": ("2d", tuple),
-    }
+# ROS 2 type -> struct codes.
+_WIRE_TYPES: Mapping[str, str] = MappingProxyType(
+    {"int64": "q", "uint64": "Q", "float64": "d", "float64[2]": "2d"}
+)
+# Wire alias (as written in a field annotation) -> ROS 2 type.
+_ALIASES: Mapping[str, str] = MappingProxyType(
+    {"Int64": "int64", "UInt64": "uint64", "Float64": "float64", "Vec2": "float64[2]"}
 )
 
 #: ``Command.flags`` bit 0: the slave runs its disturbance observer.
@@ -155,10 +156,9 @@ class MessageSpec:
 M = TypeVar("M", bound="Message")
 
 
+@cython.cclass
 class Message:
-    """Base of all message types; :func:`message` replaces both methods by generated ones."""
-
-    SPEC: ClassVar[MessageSpec]
+    """Base of all message types: CDR encoding and decoding through :func:`spec_of`."""
 
     def encode(self) -> bytes:
         """Encode to CDR bytes (header included).
@@ -166,7 +166,7 @@ class Message:
         Raises:
             MessageError: A field has the wrong type, range or array length.
         """
-        raise TypeError(f"{type(self).__name__} is not declared with @message")
+        return _SPECS[type(self)].encode(self)
 
     @classmethod
     def decode(cls: type[M], data: bytes | bytearray | memoryview) -> M:
@@ -175,17 +175,15 @@ class Message:
         Raises:
             MessageError: Wrong Python type, length or encapsulation header.
         """
-        raise TypeError(f"{cls.__name__} is not declared with @message")
+        return _SPECS[cls].decode(data)
 
 
 def _field_table(cls: type) -> tuple[tuple[str, str], ...]:
-    hints = get_type_hints(cls, include_extras=True)
     table = []
     for f in fields(cls):
-        hint = hints[f.name]
-        args = get_args(hint) if get_origin(hint) is Annotated else ()
-        ros2 = args[1] if len(args) == 2 else None
-        if ros2 not in _WIRE_TYPES:
+        ann = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        ros2 = _ALIASES.get(ann.strip())
+        if ros2 is None:
             raise TypeError(
                 f"{cls.__name__}.{f.name}: annotate with Int64, UInt64, Float64 or Vec2"
             )
@@ -197,16 +195,16 @@ def _compile(
     cls: type, table: tuple[tuple[str, str], ...], st: struct.Struct
 ) -> tuple[Callable[[Any], bytes], Callable[[Any], Any]]:
     """Generate straight-line encode/decode functions (as dataclasses does for ``__init__``)."""
-    unpack_lines, pack_args, dict_items = [], [], []
+    unpack_lines, pack_args, ctor_args = [], [], []
     for i, (name, ros2) in enumerate(table):
         if ros2 == "float64[2]":
             a, b = f"v{i}a", f"v{i}b"
             unpack_lines.append(f"    {a}, {b} = m.{name}")
             pack_args += [a, b]
-            dict_items.append(f"{name!r}: ({a}, {b})")
+            ctor_args.append(f"({a}, {b})")
         else:
             pack_args.append(f"m.{name}")
-            dict_items.append(f"{name!r}: v{i}")
+            ctor_args.append(f"v{i}")
     wire_vars = []
     for i, (_, ros2) in enumerate(table):
         wire_vars += [f"v{i}a", f"v{i}b"] if ros2 == "float64[2]" else [f"v{i}"]
@@ -228,9 +226,7 @@ def _compile(
             "    if h != _HEADER:",
             f"        raise MessageError(f'{name}: bad CDR header {{bytes(h).hex()}}, "
             f"expected {CDR_LE_HEADER.hex()}')",
-            "    o = _new(_cls)",
-            f"    _setattr(o, '__dict__', {{{', '.join(dict_items)}}})",
-            "    return o",
+            f"    return _cls({', '.join(ctor_args)})",
         ]
     )
 
@@ -248,8 +244,6 @@ def _compile(
         "_pack": st.pack,
         "_unpack": st.unpack,
         "_HEADER": CDR_LE_HEADER,
-        "_new": object.__new__,
-        "_setattr": object.__setattr__,
         "_cls": cls,
         "_why": why,
     }
@@ -257,48 +251,33 @@ def _compile(
     return namespace["encode"], namespace["decode"]
 
 
-def message(name: str) -> Callable[[type[M]], type[M]]:
-    """Class decorator turning a frozen dataclass into a wire message type.
+def message_spec(cls: type, name: str) -> MessageSpec:
+    """Derive the wire description of a message record.
 
     Args:
+        cls: The record class (fields annotated with the wire aliases, in wire order).
         name: Message name without package, e.g. ``"Command"`` for
             ``teleop_msgs/msg/Command``.
-
-    Returns:
-        The decorator; it sets ``cls.SPEC``, ``cls.encode`` and ``cls.decode``.
     """
-
-    def wrap(cls: type[M]) -> type[M]:
-        params = getattr(cls, "__dataclass_params__", None)
-        if not is_dataclass(cls) or params is None or not params.frozen:
-            raise TypeError(f"{cls.__name__}: @message needs a frozen dataclass")
-        if hasattr(cls, "__slots__") and "__dict__" not in cls.__slots__:
-            raise TypeError(f"{cls.__name__}: @message needs a dataclass without slots")
-        table = _field_table(cls)
-        st = struct.Struct("<4s" + "".join(_WIRE_TYPES[t][0] for _, t in table))
-        assert st.size == len(CDR_LE_HEADER) + 8 * sum(  # noqa: S101
-            2 if t == "float64[2]" else 1 for _, t in table
-        ), "padding would break XCDR1 alignment"
-        encode_fn, decode_fn = _compile(cls, table, st)
-        cls.SPEC = MessageSpec(
-            cls=cls,
-            schema_name=f"{SCHEMA_PACKAGE}/msg/{name}",
-            fields=table,
-            wire_struct=st,
-            size=st.size,
-            schema_text="".join(f"{t} {n}\n" for n, t in table),
-            encode=encode_fn,
-            decode=decode_fn,
-        )
-        cls.encode = encode_fn  # type: ignore[method-assign]
-        cls.decode = staticmethod(decode_fn)  # type: ignore[method-assign,assignment]
-        return cls
-
-    return wrap
+    table = _field_table(cls)
+    st = struct.Struct("<4s" + "".join(_WIRE_TYPES[t] for _, t in table))
+    assert st.size == len(CDR_LE_HEADER) + 8 * sum(  # noqa: S101
+        2 if t == "float64[2]" else 1 for _, t in table
+    ), "padding would break XCDR1 alignment"
+    encode_fn, decode_fn = _compile(cls, table, st)
+    return MessageSpec(
+        cls=cls,
+        schema_name=f"{SCHEMA_PACKAGE}/msg/{name}",
+        fields=table,
+        wire_struct=st,
+        size=st.size,
+        schema_text="".join(f"{t} {n}\n" for n, t in table),
+        encode=encode_fn,
+        decode=decode_fn,
+    )
 
 
-@message("Command")
-@dataclass(frozen=True)
+@cython.dataclasses.dataclass(frozen=True)
 class Command(Message):
     """Master → slave. Slave law: ``tau = tau_nm + kp*(q_ref - q) + kd*(dq_ref - dq)``."""
 
@@ -322,8 +301,7 @@ class Command(Message):
     flags: UInt64
 
 
-@message("Feedback")
-@dataclass(frozen=True)
+@cython.dataclasses.dataclass(frozen=True)
 class Feedback(Message):
     """Slave → master; echoes the command applied when ``q`` was sampled."""
 
@@ -349,8 +327,7 @@ class Feedback(Message):
     flags: UInt64
 
 
-@message("MasterState")
-@dataclass(frozen=True)
+@cython.dataclasses.dataclass(frozen=True)
 class MasterState(Message):
     """Master internal state, one per control step (log only)."""
 
@@ -386,8 +363,7 @@ class MasterState(Message):
     rejected_total: UInt64
 
 
-@message("SlaveState")
-@dataclass(frozen=True)
+@cython.dataclasses.dataclass(frozen=True)
 class SlaveState(Message):
     """Slave internal state, one per control step (log only)."""
 
@@ -412,8 +388,7 @@ class SlaveState(Message):
     rejected_total: UInt64
 
 
-@message("RelayRecord")
-@dataclass(frozen=True)
+@cython.dataclasses.dataclass(frozen=True)
 class RelayRecord(Message):
     """One message released by the delay relay (log only)."""
 
@@ -446,32 +421,29 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     RelayRecord,
 )
 
-_BY_SCHEMA_NAME: Mapping[str, type[Message]] = MappingProxyType(
-    {t.SPEC.schema_name: t for t in MESSAGE_TYPES}
+_SPECS: Mapping[type, MessageSpec] = MappingProxyType(
+    {t: message_spec(t, t.__name__) for t in MESSAGE_TYPES}
 )
+_BY_SCHEMA_NAME: Mapping[str, type[Message]] = MappingProxyType(
+    {spec.schema_name: t for t, spec in _SPECS.items()}
+)
+
+
+def spec_of(message_type: type) -> MessageSpec:
+    """The wire description of a message type.
+
+    Raises:
+        TypeError: Not one of :data:`MESSAGE_TYPES`.
+    """
+    try:
+        return _SPECS[message_type]
+    except (KeyError, TypeError):
+        raise TypeError(f"{message_type!r} is not a teleop message type") from None
 
 
 def by_schema_name(schema_name: str) -> type[Message] | None:
     """Message type of a schema name (``teleop_msgs/msg/Command``), ``None`` if unknown."""
     return _BY_SCHEMA_NAME.get(schema_name)
-
-
-def encode(msg: Message) -> bytes:
-    """Encode any message (same as ``msg.encode()``).
-
-    Raises:
-        MessageError: A field has the wrong type, range or array length.
-    """
-    return msg.encode()
-
-
-def decode(message_type: type[M], data: bytes | bytearray | memoryview) -> M:
-    """Decode ``data`` as ``message_type`` (same as ``message_type.decode(data)``).
-
-    Raises:
-        MessageError: Wrong Python type, length or encapsulation header.
-    """
-    return message_type.decode(data)
 
 
 _FORBIDDEN_PAIR_CHARS = frozenset("/*$?#@")
@@ -515,6 +487,7 @@ class TopicKeys:
     relay_s2m: str
 
 
+@cython.annotation_typing(False)  # a wrong type is bad input (UserError), not a TypeError
 def keys(pair: str) -> TopicKeys:
     """Key expressions of station pair ``pair`` by role.
 
@@ -534,6 +507,7 @@ def keys(pair: str) -> TopicKeys:
     )
 
 
+@cython.annotation_typing(False)  # a wrong type is bad input (UserError), not a TypeError
 def topics(pair: str) -> dict[str, type[Message]]:
     """Topic table of station pair ``pair``: key expression → message type.
 

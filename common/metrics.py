@@ -1,4 +1,4 @@
-"""Tracking metrics of a run (reference notes, section 11), from simulator or log arrays.
+"""Tracking metrics of a run (``docs/metrics.md``), from simulator or log arrays.
 
 Definitions (both joints pooled; RMS = sqrt(mean of squares)):
 
@@ -114,14 +114,12 @@ def delay_stats(delay_ns: np.ndarray) -> dict[str, float]:
     }
 
 
-def json_safe(summary: dict[str, Any]) -> dict[str, Any]:
-    """Replace NaN/inf floats by None so the JSON is standard."""
-    out = {}
-    for key, value in summary.items():
-        if isinstance(value, float) and not math.isfinite(value):
-            out[key] = None
-        elif isinstance(value, dict):
-            out[key] = json_safe(value)
-        else:
-            out[key] = value
-    return out
+def json_safe(value: Any) -> Any:
+    """Replace NaN/inf floats by None (in dicts, lists and tuples) so the JSON is standard."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: json_safe(v) for key, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value

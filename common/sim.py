@@ -2,128 +2,137 @@
 
 One loop period (1 kHz by default), in the order of the networked stations:
 
-1. slave: deliver due commands (``slave_receive``: newest valid wins), ``slave_step``,
-   feedback into the s2m channel;
-2. master: deliver due feedback (``master_receive``), operator hand force, ``master_step``,
-   command into the m2s channel;
-3. plants: integrate the master (motor torque plus hand force) and the slave (motor torque
-   plus external disturbance) over the period with the inputs held.
+1. slave station: the commands the m2s channel delivers by now, the device reading, then
+   :func:`common.station.slave.slave_period`; its feedback enters the s2m channel;
+2. master station: the feedback delivered by now, the device reading (with the operator's
+   hand force), then :func:`common.station.master.master_period`; its command enters the
+   m2s channel;
+3. both devices integrate their plants over the period with the torques held
+   (:mod:`common.model.devices`).
 
-The channel is :mod:`common.channel` (``draw`` + ``DelayLine``), exactly as in the relay. The
-same seed gives the same bytes: no clock is read except to report ``wall_s``.
+The channel is :mod:`common.channel.models` (``draw_detailed`` + ``DelayLine``), exactly as
+in the relay. Every message the stations would send, deliver or log is handed to an
+optional ``sink`` (``teleop-sim --mcap`` writes them to MCAP as the stations and the relay
+would); the run keeps the columns its summary and plots need. The same seed gives the same
+bytes: no clock is read except to report ``wall_s``.
 """
 
 from __future__ import annotations
 
 import gc
 import time
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import cython
 import numpy as np
 
-from common.channel import (
+from common.channel.models import (
     ChannelProfile,
     ChannelRngs,
     ChannelState,
     DelayLine,
     DrawResult,
+    delay_upper_bound_s,
     draw_detailed,
 )
 from common.config import Config
-from common.controllers import ControlOutput
-from common.core import (
-    AppliedCommand,
-    MasterCoreState,
-    MasterOutput,
-    MasterParams,
-    PlayoutBuffer,
-    SlaveCoreState,
-    SlaveOutput,
-    SlaveParams,
-    check_feedback,
-    master_init,
-    master_receive,
-    master_step,
-    slave_apply,
-    slave_init,
-    slave_receive,
-    slave_step,
+from common.control.reference import Reference
+from common.errors import ModelError, UserError
+from common.messages import (
+    DIRECTION_M2S,
+    DIRECTION_S2M,
+    Command,
+    Feedback,
+    MasterState,
+    RelayRecord,
+    SlaveState,
 )
-from common.errors import UserError
-from common.reference import Reference
-from common.robots import Robot
-from common.setup import (
-    Disturbance,
-    delay_upper_bound_s,
+from common.model.devices import DeviceReading, SimulatedDevice, SimulatedMaster
+from common.station.build import (
     describe_setup,
-    device_disturbance,
     device_robot,
     master_params,
+    period_ns,
     reference_from_config,
+    simulated_master,
+    simulated_slave,
     slave_params,
 )
+from common.station.master import (
+    MasterCoreState,
+    MasterParams,
+    MasterPeriod,
+    master_init,
+    master_period,
+)
+from common.station.slave import (
+    SlaveCoreState,
+    SlaveParams,
+    SlavePeriod,
+    slave_init,
+    slave_period,
+)
 
-NS_PER_S = 1_000_000_000
 # The run stops early (and is reported unstable) when a joint error exceeds this. [rad]
 DIVERGED_RAD = 3.0
 # Both stations' epochs in simulation (fixed: the run is deterministic).
 SIM_EPOCH = 1
-# Layout of the per-period record buffers of :func:`run`; pairs take two columns.
-MASTER_COLUMNS = (
-    *("q_m", "q_m_1", "dq_m", "dq_m_1", "f_hand", "f_hand_1", "fb_seq"),
-    *("p_est", "p_est_1", "w_est", "w_est_1", "p_d", "p_d_1"),
-    *("tau_m", "tau_m_1", "tau_dis_m", "tau_dis_m_1"),
-    *("u", "u_1", "cmd_q_ref", "cmd_q_ref_1", "cmd_kp", "cmd_kp_1", "cmd_kd", "cmd_kd_1"),
+# What a sink is told a message is (index into TOPIC_ROLES, field names of
+# common.messages.TopicKeys).
+M2S_SENT, M2S_DELIVERED, S2M_SENT, S2M_DELIVERED, MASTER_STATE, SLAVE_STATE = range(6)
+RELAY_M2S, RELAY_S2M = 6, 7
+TOPIC_ROLES = (
+    "m2s_sent",
+    "m2s_delivered",
+    "s2m_sent",
+    "s2m_delivered",
+    "master_state",
+    "slave_state",
+    "relay_m2s",
+    "relay_s2m",
 )
-SLAVE_COLUMNS = (
-    *("q_s", "q_s_1", "dq_s", "dq_s_1", "cmd_seq", "fb_flags"),
-    *("tau_s", "tau_s_1", "tau_dis_s", "tau_dis_s_1"),
-)
+#: ``sink(role, log_time_ns, message)``: role is one of the constants above.
+Sink = Callable[[int, int, Any], None]
+
+
+class Columns(NamedTuple):
+    """Per-period values of a state message's fields, named as the message's fields."""
+
+    q_rad: np.ndarray  # (n, 2) [rad]
+    x_m: np.ndarray  # (n, 2) handle position [m]
+    # master only (None for the slave)
+    p_e_rad: np.ndarray | None  # the law's slave position estimate [rad]
+    u_nm: np.ndarray | None  # command feed-forward torque [N m]
+    q_ref_rad: np.ndarray | None  # the operator's target [rad]
+    x_ref_m: np.ndarray | None  # the operator's target [m]
+    # slave only (None for the master)
+    tau_nm: np.ndarray | None  # motor torque [N m]
+    cmd_seq: np.ndarray | None  # seq of the command applied (-1: none)
 
 
 class SimLog(NamedTuple):
-    """Everything a run produced, indexed by loop period k (time k * dt_s).
+    """What a run recorded, by loop period k (time k * dt_s).
 
-    Master arrays at index k describe command seq k; slave arrays at index k describe
-    feedback seq k. Message deliveries are (release time, seq) pairs.
+    ``master`` row k is ``MasterState`` seq k (command k); ``slave`` row k is
+    ``SlaveState`` seq k. Message deliveries are (release time, seq) pairs.
     """
 
     dt_s: float
     n: int  # periods actually simulated
-    t_s: np.ndarray
-    # master
-    q_m: np.ndarray
-    dq_m: np.ndarray
-    x_m: np.ndarray
-    q_ref: np.ndarray
-    x_ref: np.ndarray
-    u: np.ndarray  # command feed-forward torque tau_nm
-    cmd_q_ref: np.ndarray
-    cmd_kp: np.ndarray
-    cmd_kd: np.ndarray
-    cmd_flags: int
-    p_est: np.ndarray
-    w_est: np.ndarray
-    p_d: np.ndarray
-    tau_m: np.ndarray
-    tau_dis_m: np.ndarray
-    f_hand: np.ndarray
-    fb_seq: np.ndarray
-    # slave
-    q_s: np.ndarray
-    dq_s: np.ndarray
-    x_s: np.ndarray
-    tau_s: np.ndarray
-    tau_dis_s: np.ndarray
-    cmd_seq: np.ndarray
-    fb_flags: np.ndarray
-    # channel
+    master: Columns
+    slave: Columns
     m2s_delivered: np.ndarray  # (M, 2) int64: release_ns, seq
     s2m_delivered: np.ndarray
     m2s_delay_ns: np.ndarray  # drawn delay per sent command (-1 if lost)
     s2m_delay_ns: np.ndarray
     rejected_commands: int
     diverged: bool
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Period start times. [s]"""
+        return np.arange(self.n) * self.dt_s
 
 
 class SimResult(NamedTuple):
@@ -143,6 +152,7 @@ def run(
     s2m: ChannelProfile,
     *,
     duration_s: float | None = None,
+    sink: Sink | None = None,
 ) -> SimResult:
     """Simulate one run.
 
@@ -151,350 +161,202 @@ def run(
         m2s: master-to-slave channel profile.
         s2m: slave-to-master channel profile.
         duration_s: overrides ``config.run.duration_s``. [s]
+        sink: called with every message sent, delivered and logged, in time order per
+            station (``teleop-sim --mcap``).
 
     Returns:
-        The log of every period and message.
+        The columns of every period and message.
     """
     wall0 = time.perf_counter()
     dt = config.run.dt_s
-    master_robot = device_robot(config, "master")
-    slave_robot = device_robot(config, "slave")
+    robot = device_robot(config, "master")
     dur = duration_s if duration_s is not None else config.run.duration_s
     if dur > 0.0:
         n = int(round(dur / dt))
         # A run shorter than the reference needs only its first n samples.
-        reference = reference_from_config(config, master_robot, max_samples=n)
+        reference = reference_from_config(config, robot, max_samples=n)
     else:
-        reference = reference_from_config(config, master_robot)
+        reference = reference_from_config(config, robot)
         dur = reference.duration_s
         n = int(round(dur / dt))
     if n < 1:
         raise UserError(f"duration {dur:g} s is shorter than one loop period ({dt:g} s)")
-
+    master = simulated_master(config, reference, robot)
+    slave = simulated_slave(config, reference)
     bounds = (delay_upper_bound_s(m2s), delay_upper_bound_s(s2m))
     mp = master_params(config, bounds)
     sp = slave_params(config)
-    q0 = reference.q_rad[0]
-    qm0, qm1 = float(q0[0]), float(q0[1])
-    off = config.slave.initial_offset_rad
-    periods = _periods(
-        n,
-        dt,
-        master_robot,
-        slave_robot,
-        mp,
-        sp,
-        (m2s, s2m),
-        (
-            ChannelRngs.from_seed(config.run.seed, "m2s"),
-            ChannelRngs.from_seed(config.run.seed, "s2m"),
-        ),
-        round(config.receiver.jitter_buffer_s * NS_PER_S),
-        (device_disturbance(config, "master"), device_disturbance(config, "slave")),
-        (config.operator.stiffness_n_per_m, config.operator.damping_ns_per_m),
-        reference,
-        (qm0, qm1, qm0 + off[0], qm1 + off[1]),
+    rngs = (
+        ChannelRngs.from_seed(config.run.seed, "m2s"),
+        ChannelRngs.from_seed(config.run.seed, "s2m"),
     )
-    n_done = periods.n
-    n_ref = len(reference.x_m)
-    idx_ref = np.minimum(np.arange(n_done), n_ref - 1)
-    mr = periods.master
-    sr = periods.slave
-
-    def m_col(name: str) -> np.ndarray:
-        i = MASTER_COLUMNS.index(name)
-        return mr[:, i : i + 2].copy()
-
-    def s_col(name: str) -> np.ndarray:
-        i = SLAVE_COLUMNS.index(name)
-        return sr[:, i : i + 2].copy()
-
-    q_m_arr, q_s_arr = m_col("q_m"), s_col("q_s")
-    log = SimLog(
-        dt_s=dt,
-        n=n_done,
-        t_s=np.arange(n_done) * dt,
-        q_m=q_m_arr,
-        dq_m=m_col("dq_m"),
-        x_m=master_robot.forward_kinematics_batch(q_m_arr),
-        q_ref=reference.q_rad[idx_ref],
-        x_ref=reference.x_m[idx_ref],
-        u=m_col("u"),
-        cmd_q_ref=m_col("cmd_q_ref"),
-        cmd_kp=m_col("cmd_kp"),
-        cmd_kd=m_col("cmd_kd"),
-        cmd_flags=periods.last_cmd_flags,
-        p_est=m_col("p_est"),
-        w_est=m_col("w_est"),
-        p_d=m_col("p_d"),
-        tau_m=m_col("tau_m"),
-        tau_dis_m=m_col("tau_dis_m"),
-        f_hand=m_col("f_hand"),
-        fb_seq=mr[:, MASTER_COLUMNS.index("fb_seq")].astype(np.int64),
-        q_s=q_s_arr,
-        dq_s=s_col("dq_s"),
-        x_s=slave_robot.forward_kinematics_batch(q_s_arr),
-        tau_s=s_col("tau_s"),
-        tau_dis_s=s_col("tau_dis_s"),
-        cmd_seq=sr[:, SLAVE_COLUMNS.index("cmd_seq")].astype(np.int64),
-        fb_flags=sr[:, SLAVE_COLUMNS.index("fb_flags")].astype(np.int64),
-        m2s_delivered=periods.m2s_delivered,
-        s2m_delivered=periods.s2m_delivered,
-        m2s_delay_ns=periods.m2s_delay_ns,
-        s2m_delay_ns=periods.s2m_delay_ns,
-        rejected_commands=periods.rejected_commands,
-        diverged=periods.diverged,
-    )
+    log = _periods(n, period_ns(config), master, slave, mp, sp, (m2s, s2m), rngs, sink)
     return SimResult(
         config=config,
         profiles=(m2s, s2m),
-        log=log,
+        log=log._replace(dt_s=dt),
         reference=reference,
         setup=describe_setup(config, mp.controller),
         wall_s=time.perf_counter() - wall0,
     )
 
 
-class _Periods(NamedTuple):
-    """What :func:`_periods` recorded (rows laid out as MASTER_COLUMNS, SLAVE_COLUMNS)."""
+def _released(sink: Sink, role: int, relay_role: int, due: list, line: DelayLine) -> list:
+    """Record released messages as the relay would (delivery, RelayRecord); their arrivals.
 
-    n: int  # periods simulated
-    master: np.ndarray  # (n, MASTER_COLUMNS)
-    slave: np.ndarray  # (n, SLAVE_COLUMNS)
-    m2s_delay_ns: np.ndarray  # drawn delay per command (-1: lost) [ns]
-    s2m_delay_ns: np.ndarray
-    m2s_delivered: np.ndarray  # (M, 2): release_ns [ns], seq
-    s2m_delivered: np.ndarray
-    last_cmd_flags: int
-    rejected_commands: int
-    diverged: bool
+    With a sink, the delay lines carry ``(message, t_in_ns, drawn_delay_ns, seq, copy)``.
+    """
+    direction = DIRECTION_M2S if role == M2S_DELIVERED else DIRECTION_S2M
+    out = []
+    depth = len(line) + len(due)
+    for release_ns, item in due:
+        msg, t_in, drawn, seq, copy = item
+        depth -= 1
+        sink(role, release_ns, msg)
+        sink(
+            relay_role,
+            release_ns,
+            RelayRecord(
+                release_ns, t_in, release_ns, drawn, 0, direction, seq, depth, line.dropped, copy
+            ),
+        )
+        out.append((release_ns, msg))
+    return out
 
 
 def _periods(
     n: int,
-    dt: float,
-    master_robot: Robot,
-    slave_robot: Robot,
+    dt_ns: int,
+    master: SimulatedMaster,
+    slave: SimulatedDevice,
     mp: MasterParams,
     sp: SlaveParams,
     profiles: tuple[ChannelProfile, ChannelProfile],
     rngs: tuple[ChannelRngs, ChannelRngs],
-    jitter_ns: int,
-    disturbances: tuple[Disturbance, Disturbance],
-    hand: tuple[float, float],
-    reference: Reference,
-    q_start: tuple[float, float, float, float],
-) -> _Periods:
-    """The loop of :func:`run`: ``n`` periods of ``dt`` from rest at ``q_start``.
+    sink: Sink | None,
+) -> SimLog:
+    """The loop of :func:`run`: ``n`` periods of ``dt_ns`` from rest.
 
     Args:
         n: periods to simulate.
-        dt: loop period. [s]
-        master_robot: the master device.
-        slave_robot: the slave robot.
+        dt_ns: loop period. [ns]
+        master: the master device (with the operator).
+        slave: the slave device.
         mp: master station constants.
         sp: slave station constants.
         profiles: channel profiles, m2s and s2m.
         rngs: their random streams.
-        jitter_ns: both receivers' jitter buffer. [ns]
-        disturbances: external torques on the master and on the slave.
-        hand: operator stiffness [N/m] and damping [N s/m].
-        reference: the operator's target.
-        q_start: master then slave joint angles. [rad]
+        sink: receives every message, or None.
 
     Returns:
-        The records of every period and message.
+        The columns of every period and message.
     """
-    # Annotated locals are C doubles when the module is compiled (setup.py).
-    qm0: float
-    qm1: float
-    dqm0: float = 0.0
-    dqm1: float = 0.0
-    qs0: float
-    qs1: float
-    dqs0: float = 0.0
-    dqs1: float = 0.0
-    x0: float
-    x1: float
-    j11: float
-    j12: float
-    j21: float
-    j22: float
-    xr0: float
-    xr1: float
-    vr0: float
-    vr1: float
-    fh0: float
-    fh1: float
-    tm0: float
-    tm1: float
-    ts0: float
-    ts1: float
     err: float
-    k_h: float
-    b_h: float
-    qm0, qm1, qs0, qs1 = q_start
-    k_h, b_h = hand
     m2s, s2m = profiles
     rng_m2s, rng_s2m = rngs
-    dist_m, dist_s = disturbances
-    dt_ns = round(dt * NS_PER_S)
     # Typed (extension types when compiled): C field reads in the loop.
-    ms: MasterCoreState = master_init(mp, (qm0, qm1))
-    ss: SlaveCoreState = slave_init(sp, (qs0, qs1))
-    so: SlaveOutput
-    mo: MasterOutput
-    c: ControlOutput
-    cmd: AppliedCommand
+    rm: DeviceReading = master.read()
+    rs: DeviceReading = slave.read()
+    ms: MasterCoreState = master_init(mp, rm.q_rad, SIM_EPOCH)
+    ss: SlaveCoreState = slave_init(sp, rs.q_rad, SIM_EPOCH)
+    mo: MasterPeriod
+    so: SlavePeriod
+    m_log: MasterState
+    s_log: SlaveState
+    cmd: Command
+    fb: Feedback
     res: DrawResult
     ch_m2s: ChannelState = ChannelState()
     ch_s2m: ChannelState = ChannelState()
     line_m2s: DelayLine = DelayLine(capacity=1 << 20)
     line_s2m: DelayLine = DelayLine(capacity=1 << 20)
-    playout_s: PlayoutBuffer = PlayoutBuffer(dt_ns, jitter_ns)
-    playout_m: PlayoutBuffer = PlayoutBuffer(dt_ns, jitter_ns)
 
-    # Per-period records, one row per period (MASTER_COLUMNS, SLAVE_COLUMNS), written
-    # through typed views when compiled (sim.pxd): no per-period object outlives its period,
-    # so the loop reuses warm memory. Messages in flight travel inside the delay lines and
-    # regulators.
-    m_rec = np.zeros((n, len(MASTER_COLUMNS)))
-    s_rec = np.zeros((n, len(SLAVE_COLUMNS)))
+    # Per-period columns, written through typed views when compiled: no per-period object
+    # outlives its period (messages in flight travel inside the delay lines and playouts).
+    m_rec = np.zeros((n, 12))  # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m
+    s_rec = np.zeros((n, 7))  # q_rad, x_m, tau_nm, cmd_seq
     m2s_delay = np.zeros(n, dtype=np.int64)
     s2m_delay = np.zeros(n, dtype=np.int64)
-    mv: cython.double[:, ::1] = m_rec  # noqa: F821
-    sv: cython.double[:, ::1] = s_rec  # noqa: F821
-    m2s_delay_view: cython.longlong[::1] = m2s_delay  # noqa: F821
-    s2m_delay_view: cython.longlong[::1] = s2m_delay  # noqa: F821
+    mv: cython.double[:, ::1] = m_rec
+    sv: cython.double[:, ::1] = s_rec
+    m2s_delay_view: cython.longlong[::1] = m2s_delay
+    s2m_delay_view: cython.longlong[::1] = s2m_delay
     # Deliveries (release_ns, seq): a message arrives at most twice (once duplicated).
     m2s_deliv = np.zeros((2 * n, 2), dtype=np.int64)
     s2m_deliv = np.zeros((2 * n, 2), dtype=np.int64)
-    m2s_deliv_view: cython.longlong[:, ::1] = m2s_deliv  # noqa: F821
-    s2m_deliv_view: cython.longlong[:, ::1] = s2m_deliv  # noqa: F821
+    m2s_deliv_view: cython.longlong[:, ::1] = m2s_deliv
+    s2m_deliv_view: cython.longlong[:, ::1] = s2m_deliv
     n_m2s = n_s2m = 0
-    last_flags = 0
-    x_ref_all = reference.x_m.tolist()
-    dx_ref_all = reference.dx_m_s.tolist()
-    n_ref = len(x_ref_all)
-    disturb_m, disturb_s = dist_m.active, dist_s.active
     diverged = False
+    recording = sink is not None
 
     # The loop creates no reference cycles: the collector would only walk the heap.
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        k: cython.Py_ssize_t = 0  # noqa: F821
+        k: cython.Py_ssize_t = 0
         for k in range(n):
             t_ns = k * dt_ns
-            qs = (qs0, qs1)
-            dqs = (dqs0, dqs1)
             # ---- slave station
-            for release_ns, cmd in line_m2s.pop_due_entries(t_ns):
+            arrivals = line_m2s.pop_due_entries(t_ns)
+            if recording:
+                arrivals = _released(sink, M2S_DELIVERED, RELAY_M2S, arrivals, line_m2s)
+            for release_ns, cmd in arrivals:
                 m2s_deliv_view[n_m2s, 0] = release_ns
                 m2s_deliv_view[n_m2s, 1] = cmd.seq
                 n_m2s += 1
-                ss, reason = slave_receive(sp, ss, cmd, t_ns)
-                if not reason:
-                    playout_s.push(cmd.seq, cmd, t_ns)
-            due = playout_s.pop_due(t_ns)
-            if due is not None:
-                ss = slave_apply(ss, due, t_ns)
-            ss, so = slave_step(sp, ss, t_ns, qs, dqs)
-            fb = (k, so.cmd_seq, qs, dqs)  # seq, echo, q, dq
+            rs = slave.read()
+            ss, so = slave_period(sp, ss, t_ns, 0, arrivals, rs)
+            fb = so.feedback
             res = draw_detailed(s2m, ch_s2m, t_ns, rng_s2m)
             ch_s2m = res.state
             s2m_delay_view[k] = -1 if res.lost else res.delay_ns[0]
-            for release_ns in res.release_ns:
-                line_s2m.push(release_ns, fb)
+            for i in range(len(res.release_ns)):
+                release_ns = res.release_ns[i]
+                line_s2m.push(release_ns, (fb, t_ns, res.delay_ns[i], k, i) if recording else fb)
             # ---- master station
-            for release_ns, fb in line_s2m.pop_due_entries(t_ns):
-                seq, _, fq, fdq = fb
+            arrivals = line_s2m.pop_due_entries(t_ns)
+            if recording:
+                arrivals = _released(sink, S2M_DELIVERED, RELAY_S2M, arrivals, line_s2m)
+            for release_ns, fb in arrivals:
                 s2m_deliv_view[n_s2m, 0] = release_ns
-                s2m_deliv_view[n_s2m, 1] = seq
+                s2m_deliv_view[n_s2m, 1] = fb.seq
                 n_s2m += 1
-                if check_feedback(ms, SIM_EPOCH, seq, fq, fdq, t_ns):
-                    ms = ms._replace(rejected=ms.rejected + 1)
-                else:
-                    playout_m.push(seq, fb, t_ns)
-            due = playout_m.pop_due(t_ns)
-            if due is not None:
-                seq, echo, fq, fdq = due
-                ms, _ = master_receive(ms, SIM_EPOCH, seq, echo, fq, fdq, t_ns)
-            # operator hand on the master handle (force sensed, see common.core)
-            x0, x1, j11, j12, j21, j22 = master_robot.handle_floats(qm0, qm1)
-            xr0, xr1 = x_ref_all[k if k < n_ref else n_ref - 1]
-            vr0, vr1 = dx_ref_all[k if k < n_ref else n_ref - 1]
-            fh0 = k_h * (xr0 - x0) + b_h * (vr0 - j11 * dqm0 - j12 * dqm1)
-            fh1 = k_h * (xr1 - x1) + b_h * (vr1 - j21 * dqm0 - j22 * dqm1)
-            tau_hand = (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1)
-            ms, mo = master_step(mp, ms, (qm0, qm1), (dqm0, dqm1), tau_hand)
-            c = mo.control
-            cmd = AppliedCommand(SIM_EPOCH, k, t_ns, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags)
-            last_flags = c.flags
+            rm = master.read()
+            ms, mo = master_period(mp, ms, t_ns, 0, arrivals, rm)
+            cmd = mo.command
             res = draw_detailed(m2s, ch_m2s, t_ns, rng_m2s)
             ch_m2s = res.state
             m2s_delay_view[k] = -1 if res.lost else res.delay_ns[0]
-            for release_ns in res.release_ns:
-                line_m2s.push(release_ns, cmd)
-            # ---- records: mv[k, i] is column i of MASTER_COLUMNS, sv[k, i] of SLAVE_COLUMNS
-            pe, we, pd, tm, td = c.p_est, c.w_est, ms.p_d, mo.tau_motor, mo.tau_dis_hat
-            u, qr, kp, kd = c.tau, c.q_ref, c.kp, c.kd
-            mv[k, 0] = qm0
-            mv[k, 1] = qm1
-            mv[k, 2] = dqm0
-            mv[k, 3] = dqm1
-            mv[k, 4] = fh0
-            mv[k, 5] = fh1
-            mv[k, 6] = ms.fb_seq
-            mv[k, 7] = pe[0]
-            mv[k, 8] = pe[1]
-            mv[k, 9] = we[0]
-            mv[k, 10] = we[1]
-            mv[k, 11] = pd[0]
-            mv[k, 12] = pd[1]
-            mv[k, 13] = tm[0]
-            mv[k, 14] = tm[1]
-            mv[k, 15] = td[0]
-            mv[k, 16] = td[1]
-            mv[k, 17] = u[0]
-            mv[k, 18] = u[1]
-            mv[k, 19] = qr[0]
-            mv[k, 20] = qr[1]
-            mv[k, 21] = kp[0]
-            mv[k, 22] = kp[1]
-            mv[k, 23] = kd[0]
-            mv[k, 24] = kd[1]
-            st, sd = so.tau, so.tau_dis_hat
-            sv[k, 0] = qs0
-            sv[k, 1] = qs1
-            sv[k, 2] = dqs0
-            sv[k, 3] = dqs1
-            sv[k, 4] = so.cmd_seq
-            sv[k, 5] = so.flags
-            sv[k, 6] = st[0]
-            sv[k, 7] = st[1]
-            sv[k, 8] = sd[0]
-            sv[k, 9] = sd[1]
+            for i in range(len(res.release_ns)):
+                release_ns = res.release_ns[i]
+                line_m2s.push(release_ns, (cmd, t_ns, res.delay_ns[i], k, i) if recording else cmd)
+            if recording:
+                sink(S2M_SENT, t_ns, so.feedback)
+                sink(M2S_SENT, t_ns, cmd)
+                sink(MASTER_STATE, t_ns, mo.log)
+                sink(SLAVE_STATE, t_ns, so.log)
+            # ---- columns (names of MasterState and SlaveState fields, see Columns)
+            m_log = mo.log
+            s_log = so.log
+            mv[k, 0], mv[k, 1] = m_log.q_rad
+            mv[k, 2], mv[k, 3] = m_log.x_m
+            mv[k, 4], mv[k, 5] = m_log.p_e_rad
+            mv[k, 6], mv[k, 7] = m_log.u_nm
+            mv[k, 8], mv[k, 9] = m_log.q_ref_rad
+            mv[k, 10], mv[k, 11] = m_log.x_ref_m
+            sv[k, 0], sv[k, 1] = s_log.q_rad
+            sv[k, 2], sv[k, 3] = s_log.x_m
+            sv[k, 4], sv[k, 5] = s_log.tau_nm
+            sv[k, 6] = s_log.cmd_seq
             # ---- plants, inputs held over the period
-            tm0, tm1 = mo.tau_motor
-            if disturb_m:
-                d = dist_m.at(k * dt)
-                tm0, tm1 = tm0 + d[0], tm1 + d[1]
-            ts0, ts1 = so.tau
-            if disturb_s:
-                d = dist_s.at(k * dt)
-                ts0, ts1 = ts0 + d[0], ts1 + d[1]
             try:
-                qm0, qm1, dqm0, dqm1 = master_robot.step_floats(
-                    qm0, qm1, dqm0, dqm1, tm0, tm1, fh0, fh1, dt
-                )
-                qs0, qs1, dqs0, dqs1 = slave_robot.step_floats(
-                    qs0, qs1, dqs0, dqs1, ts0, ts1, 0.0, 0.0, dt
-                )
-            except UserError:  # the linkage reached a singularity: the run has diverged
+                master.apply(mo.tau_motor)
+                slave.apply(so.tau)
+            except ModelError:  # the linkage reached a singularity: the run has diverged
                 diverged = True
                 break
-            err = abs(qs0 - qm0) + abs(qs1 - qm1)
+            err = abs(slave.q0 - master.q0) + abs(slave.q1 - master.q1)
             if not err < DIVERGED_RAD:  # also NaN and inf
                 diverged = True
                 break
@@ -502,15 +364,35 @@ def _periods(
         if gc_was_enabled:
             gc.enable()
     n_done = k + 1
-    return _Periods(
-        n_done,
-        m_rec[:n_done],
-        s_rec[:n_done],
-        m2s_delay[:n_done],
-        s2m_delay[:n_done],
-        m2s_deliv[:n_m2s].copy(),
-        s2m_deliv[:n_s2m].copy(),
-        last_flags,
-        ss.rejected,
-        diverged,
+    m = m_rec[:n_done]
+    s = s_rec[:n_done]
+    return SimLog(
+        dt_s=0.0,  # set by run()
+        n=n_done,
+        master=Columns(
+            q_rad=m[:, 0:2].copy(),
+            x_m=m[:, 2:4].copy(),
+            p_e_rad=m[:, 4:6].copy(),
+            u_nm=m[:, 6:8].copy(),
+            q_ref_rad=m[:, 8:10].copy(),
+            x_ref_m=m[:, 10:12].copy(),
+            tau_nm=None,
+            cmd_seq=None,
+        ),
+        slave=Columns(
+            q_rad=s[:, 0:2].copy(),
+            x_m=s[:, 2:4].copy(),
+            p_e_rad=None,
+            u_nm=None,
+            q_ref_rad=None,
+            x_ref_m=None,
+            tau_nm=s[:, 4:6].copy(),
+            cmd_seq=s[:, 6].astype(np.int64),
+        ),
+        m2s_delivered=m2s_deliv[:n_m2s].copy(),
+        s2m_delivered=s2m_deliv[:n_s2m].copy(),
+        m2s_delay_ns=m2s_delay[:n_done],
+        s2m_delay_ns=s2m_delay[:n_done],
+        rejected_commands=ss.rejected,
+        diverged=diverged,
     )

@@ -7,7 +7,7 @@ scouting off). For every station pair P it subscribes ``teleop/P/m2s/sent`` and
 simulator runs) and republishes the bytes unchanged, with their encoding, attachment,
 priority and timestamp, on ``.../delivered`` (express). The relay never decodes payloads.
 
-Threads (``../shared/reference/netem.md`` Sec. 8):
+Threads (``docs/relay.md``):
 
 * Zenoh subscriber callbacks take ``t_in = monotonic_ns()``, draw under one short lock,
   push onto the delay line and notify the release thread only when the head changed.
@@ -37,7 +37,7 @@ Threads (``../shared/reference/netem.md`` Sec. 8):
   publishers off the command key in the first place. Publishers use ``congestion_control=DROP``
   by default, so a slow or stuck consumer cannot stall the release thread (a put gives up
   after zenoh's ``wait_before_drop``, 1 ms); the TX queues are enlarged to 16 batches,
-  which removes the express-mode drops of zenoh.md Sec. 5.2 in practice.
+  which removes express-mode drops in practice (``docs/zenoh.md``).
 
 Runtime profile changes (no restart): a query or a put on ``teleop/@netem/profile`` with
 JSON ``{"direction": "m2s"|"s2m"|"both", "spec": SPEC, "pair": P (optional)}`` (or
@@ -45,9 +45,11 @@ JSON ``{"direction": "m2s"|"s2m"|"both", "spec": SPEC, "pair": P (optional)}`` (
 applies to messages arriving after it; in-flight messages keep their release times (in
 ``independent`` mode new messages may overtake them after a delay decrease, in ``fifo`` mode
 they queue behind them). Without ``pair`` the change sets the direction's default and
-applies to every pair. A query gets the applied profiles as its reply (or an error); a put
-is acknowledged on ``teleop/@netem/profile/ack``. Each change is logged on stderr and as an
-MCAP event. An empty query returns the current profiles and counters.
+applies to every pair. A ``spec`` that names a file is refused (the relay reads no file a
+request names; ``teleop-netem set`` sends profiles parsed). A query gets the applied
+profiles as its reply (or an error); a put is acknowledged on
+``teleop/@netem/profile/ack``. Each change is logged on stderr and as an MCAP event. An
+empty query returns the current profiles and counters.
 
 Usage::
 
@@ -63,14 +65,10 @@ from __future__ import annotations
 import argparse
 import array
 import contextlib
-import ctypes
 import json
 import logging
 import math
-import os
 import random
-import re
-import signal
 import sys
 import threading
 import time
@@ -80,38 +78,49 @@ from typing import Any
 
 import zenoh
 
-from common.channel import (
+from common.channel.models import (
     DEFAULT_CAPACITY,
     DEFAULT_SPEC,
-    DIRECTIONS,
     ChannelProfile,
     ChannelRngs,
     ChannelState,
     DelayLine,
-    describe,
     draw_detailed,
+)
+from common.channel.spec import (
+    DIRECTIONS,
+    describe,
     format_spec,
     parse_profile_argument,
     profile_from_dict,
 )
-from common.cliargs import (
+from common.errors import UserError
+from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, topics, validate_pair
+from common.metrics import json_safe
+from plumbing.cliargs import (
     UserErrorParser,
+    guarded,
     nonneg_float,
     nonneg_int,
     positive_float,
     positive_int,
 )
-from common.errors import UserError
-from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, topics, validate_pair
-from netem.security import INSECURE_WARNING, apply_relay_security, is_tls, load_identity
+from plumbing.files import load_profiles
+from plumbing.realtime import (
+    install_shutdown_signals,
+    set_realtime,
+    set_realtime_threads,
+    set_timer_slack_ns,
+)
+from plumbing.security import INSECURE_WARNING, apply_relay_security, is_tls, load_identity
+from plumbing.zenoh_io import DEFAULT_LISTEN, validate_endpoint, zenoh_config
 
 log = logging.getLogger("teleop-netem")
 
 ADMIN_KEY = "teleop/@netem/profile"
 ACK_KEY = "teleop/@netem/profile/ack"
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 NODE_NAME = "netem"
-_PR_SET_TIMERSLACK = 29
+PROG = "teleop-netem"
 _DIRECTION_CODE = {"m2s": DIRECTION_M2S, "s2m": DIRECTION_S2M}
 # Messages the recorder thread writes per GIL hold (~5 us each). [-]
 RECORDER_BATCH = 8
@@ -125,59 +134,8 @@ DEFAULT_MAX_RATE_HZ = 3000.0
 DEFAULT_MAX_PAYLOAD_BYTES = 4096
 _RATE_WINDOW_NS = 200_000_000
 _RATE_MIN_SPAN_NS = 100_000_000
-# Link lease of the relay and the stations [ms] (zenoh's default, for comparison).
-LEASE_MS = 1000
-_ZENOH_DEFAULT_LEASE_MS = 10_000
-_ZENOH_DEFAULT_WAIT_BEFORE_CLOSE_US = 5_000_000
 # Per-direction cap on stored lateness / delay samples for percentiles (~1.4 h at 1 kHz).
 _MAX_SAMPLES = 5_000_000
-
-_ENDPOINT_RE = re.compile(
-    r"^(?P<proto>tcp|udp|tls|quic)/"
-    r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]*[A-Za-z0-9])?)"
-    r":(?P<port>[0-9]{1,5})(?:[?#].*)?$"
-)
-
-
-def validate_endpoint(text: str) -> str:
-    """Check a Zenoh endpoint of the form ``tcp/HOST:PORT`` (also ``udp``, ``tls``, ``quic``).
-
-    Args:
-        text: Endpoint, e.g. ``tcp/127.0.0.1:7447`` or ``tls/[::1]:7447``; zenoh
-            ``?metadata`` / ``#config`` suffixes are allowed.
-
-    Returns:
-        The endpoint unchanged.
-
-    Raises:
-        UserError: Not of that form or port out of range.
-    """
-    m = _ENDPOINT_RE.match(text or "")
-    if m is None:
-        raise UserError(
-            f"bad endpoint {text!r}: expected tcp/HOST:PORT, udp/HOST:PORT, tls/HOST:PORT "
-            "or quic/HOST:PORT"
-        )
-    if int(m.group("port")) > 65535:
-        raise UserError(f"bad endpoint {text!r}: port must be in 0..65535")
-    return text
-
-
-def set_timer_slack_ns(slack_ns: int = 1) -> bool:
-    """Set the calling thread's timer slack (Linux ``prctl``); no-op elsewhere.
-
-    Args:
-        slack_ns: Slack [ns]; the kernel default is 50 000 ns.
-
-    Returns:
-        Whether the call succeeded.
-    """
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
 
 # --------------------------------------------------------------------------- statistics
 
@@ -456,11 +414,9 @@ class Relay:
 
     def _release_loop(self) -> None:
         self.timer_slack_ok = set_timer_slack_ns(1)
-        if self.rt_priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
-            except (OSError, AttributeError) as exc:
-                log.warning("cannot use SCHED_FIFO %d: %s", self.rt_priority, exc)
+        why = set_realtime(self.rt_priority)
+        if why:
+            log.warning("%s", why)
         cond, line, clock_ns = self._cond, self._line, self._clock_ns
         while True:
             with cond:
@@ -608,7 +564,7 @@ class Relay:
             spec = request["spec"]
             if not isinstance(spec, str):
                 raise UserError("profile request: 'spec' must be a string")
-            m2s, s2m = parse_profile_argument(spec)
+            m2s, s2m = parse_profile_argument(spec)  # no file reader: a file is refused
             new = {"m2s": m2s, "s2m": s2m}
         else:
             p = profile_from_dict(request["profile"])
@@ -658,7 +614,7 @@ class Relay:
                 self._event("warning", f"rejected profile request: {exc}")
                 query.reply_err(str(exc))
                 return
-            query.reply(ADMIN_KEY, json.dumps(_no_nan(reply)))
+            query.reply(ADMIN_KEY, json.dumps(json_safe(reply)))
 
     def _on_admin_put(self, sample: zenoh.Sample) -> None:
         try:
@@ -669,7 +625,7 @@ class Relay:
             reply = {"ok": False, "error": str(exc)}
         if self._ack_pub is not None:
             with contextlib.suppress(zenoh.ZError):
-                self._ack_pub.put(json.dumps(_no_nan(reply)))
+                self._ack_pub.put(json.dumps(json_safe(reply)))
 
     def report_shedding(self) -> None:
         """Say which streams shed messages since the last call (stderr and MCAP event)."""
@@ -741,24 +697,13 @@ def _ms(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{x * 1e3:.3f}ms"
 
 
-def _no_nan(obj: Any) -> Any:
-    """Replace NaN (no data) by None so the result is strict JSON."""
-    if isinstance(obj, float) and math.isnan(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _no_nan(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_no_nan(v) for v in obj]
-    return obj
-
-
 # --------------------------------------------------------------------------- CLI
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser of ``teleop-netem`` (run mode)."""
     p = UserErrorParser(
-        prog="teleop-netem",
+        prog=PROG,
         description="Zenoh router that delays teleop traffic per direction "
         "(subcommand 'set' changes a running relay's profile).",
     )
@@ -842,54 +787,12 @@ def build_set_parser() -> argparse.ArgumentParser:
 
 
 def _resolve_profiles(args: argparse.Namespace) -> dict[str, ChannelProfile]:
-    m2s, s2m = parse_profile_argument(args.delay)
+    m2s, s2m = load_profiles(args.delay)
     if args.delay_m2s is not None:
-        m2s = parse_profile_argument(args.delay_m2s)[0]
+        m2s = load_profiles(args.delay_m2s)[0]
     if args.delay_s2m is not None:
-        s2m = parse_profile_argument(args.delay_s2m)[1]
+        s2m = load_profiles(args.delay_s2m)[1]
     return {"m2s": m2s, "s2m": s2m}
-
-
-def zenoh_config(
-    mode: str, *, listen: str | None = None, connect: str | None = None, path: str | None = None
-) -> zenoh.Config:
-    """Zenoh config of the relay (router) or of a client, multicast scouting off.
-
-    Args:
-        mode: ``"router"`` or ``"client"``.
-        listen: Endpoint to listen on.
-        connect: Endpoint to connect to.
-        path: Optional JSON5 file loaded first.
-    """
-    try:
-        conf = zenoh.Config.from_file(path) if path else zenoh.Config()
-    except (zenoh.ZError, OSError) as exc:
-        raise UserError(f"cannot load zenoh config {path!r}: {exc}") from None
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    else:
-        conf.insert_json5("listen/endpoints", "[]")
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    # A 1 s lease (zenoh's default is 10 s; a config file's own value is kept): every node
-    # announces it, so both ends of a partitioned link expire it within ~1 s, and a client
-    # cut off from the relay starts reconnecting while the link is still down instead of
-    # waiting for TCP retransmissions after it heals (zenoh.md Sec. 1.7).
-    if json.loads(conf.get_json("transport/link/tx/lease")) == _ZENOH_DEFAULT_LEASE_MS:
-        conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
-    # A BLOCK put stuck on a dead link keeps the transport open (and the lease from
-    # expiring) until wait_before_close: 5 s by default, measured in the partition test.
-    # Close such a link after one lease instead.
-    block = "transport/link/tx/queue/congestion_control/block/wait_before_close"
-    if json.loads(conf.get_json(block)) == _ZENOH_DEFAULT_WAIT_BEFORE_CLOSE_US:
-        conf.insert_json5(block, str(LEASE_MS * 1000))
-    # Express puts need a TX batch each; 16 instead of 2 avoids drops under short stalls.
-    for prio in ("real_time", "interactive_high", "interactive_low", "data_high", "data"):
-        conf.insert_json5(f"transport/link/tx/queue/size/{prio}", "16")
-    return conf
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -909,7 +812,7 @@ def _run(args: argparse.Namespace) -> int:
         log.warning("%s (%s)", INSECURE_WARNING, listen)
     recorder = None
     if args.record:
-        from common.recorder import ThreadedRecorder
+        from plumbing.recorder import ThreadedRecorder  # noqa: PLC0415
 
         metadata = {
             "netem": {
@@ -926,7 +829,7 @@ def _run(args: argparse.Namespace) -> int:
             args.record, metadata=metadata, max_queue=args.record_queue, batch=RECORDER_BATCH
         )
     stop = threading.Event()
-    restore = _install_signals(stop)
+    restore = install_shutdown_signals(stop.set)
     relay = None
     try:
         relay = _serve(args, listen, profiles, conf, recorder, stop)
@@ -953,7 +856,7 @@ def _serve(
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        print(f"error: cannot open zenoh router on {listen}: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: cannot open zenoh router on {listen}: {exc}", file=sys.stderr)
         return None
     relay = None
     try:
@@ -976,7 +879,12 @@ def _serve(
         )
         relay.start()
         if args.rt_priority > 1:
-            _realtime_threads(args.rt_priority - 1)
+            # One below the release thread and the stations' loops (--rt-priority): the
+            # release thread waits for the GIL whenever an intake callback or the recorder
+            # holds it, and a flood's intake must not keep a station's loop off a CPU.
+            why = set_realtime_threads(args.rt_priority - 1, skip=("netem-release",))
+            if why:
+                log.warning("%s", why)
         if recorder is not None:
             recorder.flush()
         log.info(
@@ -998,31 +906,11 @@ def _serve(
     return relay
 
 
-def _realtime_threads(priority: int) -> None:
-    """SCHED_FIFO ``priority`` for the relay's other Python threads (callbacks, recorder).
-
-    The real-time release thread waits for the GIL whenever an intake callback or the
-    recorder holds it; at normal priority a busy host can preempt such a holder for a
-    whole scheduler slice (priority inversion), which showed as 15 ms release lateness
-    p99 under the flood test. One below the release thread and the stations' loops
-    (``--rt-priority``), so a flood's intake cannot keep a station's loop off a CPU.
-    """
-    me = threading.get_ident()
-    for t in threading.enumerate():
-        if t.ident == me or t.native_id is None or t.name == "netem-release":
-            continue
-        try:
-            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError, ValueError) as exc:
-            log.warning("cannot use SCHED_FIFO %d for thread %s: %s", priority, t.name, exc)
-            return
-
-
 def _close_recorder(recorder: Any, relay: Relay | None, path: str | None) -> int:
     if recorder is None:
         return 0
     if relay is not None:
-        summary = {d: json.dumps(_no_nan(s.summary())) for d, s in relay.stats.items()}
+        summary = {d: json.dumps(json_safe(s.summary())) for d, s in relay.stats.items()}
         try:
             recorder.add_metadata("netem_summary", summary)
         except Exception as exc:
@@ -1030,7 +918,7 @@ def _close_recorder(recorder: Any, relay: Relay | None, path: str | None) -> int
     try:
         recorder.close()
     except Exception as exc:
-        print(f"error: recording {path}: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: recording {path}: {exc}", file=sys.stderr)
         return 1
     stats = recorder.stats()
     log.info(
@@ -1042,33 +930,15 @@ def _close_recorder(recorder: Any, relay: Relay | None, path: str | None) -> int
     return 0
 
 
-def _install_signals(stop: threading.Event) -> Callable[[], None]:
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    previous = {}
-    for s in (signal.SIGINT, signal.SIGTERM):
-        previous[s] = signal.signal(s, lambda *_: stop.set())
-
-    def restore() -> None:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-    return restore
-
-
 def _set(args: argparse.Namespace) -> int:
     connect = validate_endpoint(args.connect)
     if args.pair is not None:
         validate_pair(args.pair)
     if not args.timeout_s > 0:
         raise UserError(f"--timeout-s must be > 0, got {args.timeout_s}")
-    m2s, s2m = parse_profile_argument(args.delay)  # validate locally first
-    if args.delay.strip().lower().endswith(".toml"):
-        # the relay may not see this file: send the parsed profiles
-        dirs = DIRECTIONS if args.direction == "both" else (args.direction,)
-        requests = [{"direction": d, "profile": describe(m2s if d == "m2s" else s2m)} for d in dirs]
-    else:
-        requests = [{"direction": args.direction, "spec": args.delay}]
+    m2s, s2m = load_profiles(args.delay)  # files are read here: the relay may not see them
+    dirs = DIRECTIONS if args.direction == "both" else (args.direction,)
+    requests = [{"direction": d, "profile": describe(m2s if d == "m2s" else s2m)} for d in dirs]
     for r in requests:
         if args.pair is not None:
             r["pair"] = args.pair
@@ -1076,7 +946,7 @@ def _set(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        print(f"error: cannot connect to relay at {connect}: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: cannot connect to relay at {connect}: {exc}", file=sys.stderr)
         return 1
     try:
         for request in requests:
@@ -1086,7 +956,7 @@ def _set(args: argparse.Namespace) -> int:
                 got = True
                 if reply.ok is None:
                     reason = reply.err.payload.to_string()
-                    print(f"error: relay rejected the profile: {reason}", file=sys.stderr)
+                    print(f"{PROG}: error: relay rejected the profile: {reason}", file=sys.stderr)
                     return 2
                 ack = json.loads(reply.ok.payload.to_string())
                 for c in ack.get("changes", []):
@@ -1112,23 +982,20 @@ def main(argv: list[str] | None = None) -> int:
         Exit status: 0 ok, 1 runtime failure, 2 bad input.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
+
+    def body() -> int:
         if argv and argv[0] == "set":
-            args = build_set_parser().parse_args(argv[1:])
-            return _set(args)
-        if argv and argv[0] == "run":
-            argv = argv[1:]
-        args = build_parser().parse_args(argv)
+            return _set(build_set_parser().parse_args(argv[1:]))
+        args = build_parser().parse_args(argv[1:] if argv and argv[0] == "run" else argv)
         logging.basicConfig(
             stream=sys.stderr,
             level=getattr(logging, args.log_level.upper()),
-            format="teleop-netem: %(message)s",
+            format=f"{PROG}: %(message)s",
         )
         zenoh.init_log_from_env_or("error")
         return _run(args)
-    except UserError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+
+    return guarded(PROG, body, failures=(zenoh.ZError, OSError))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The compiled hot path (setup.py, common.accel): same results as the sources, safe fallback.
+"""The compiled hot path (setup.py, common.accel, tools/pxdgen.py): same results as the
+sources, declarations that follow the sources, safe fallback.
 
 These tests need the Cython build (``pip install -e .`` with a C compiler); on a pure Python
 install they are skipped with the reason.
@@ -29,7 +30,7 @@ def _sim(
 ) -> tuple[dict, bytes]:
     summary, log = tmp / f"{name}.json", tmp / f"{name}.mcap"
     proc = subprocess.run(
-        [sys.executable, "-m", "common.cli", *args, "--summary", str(summary), "--mcap", str(log)],
+        [sys.executable, "-m", "tools.sim", *args, "--summary", str(summary), "--mcap", str(log)],
         capture_output=True,
         text=True,
         env=env,
@@ -75,7 +76,7 @@ def test_compiled_and_pure_runs_are_identical(tmp_path, args):
 
 
 @compiled
-@pytest.mark.parametrize("edited_file", ["dob.py", "robots.pxd"])
+@pytest.mark.parametrize("edited_file", ["control/dob.py", "model/robots.pxd"])
 def test_extension_built_from_another_source_is_not_used(tmp_path, edited_file):
     """After an edit (or a git pull) the sources run, with a warning, until rebuilt.
 
@@ -86,7 +87,7 @@ def test_extension_built_from_another_source_is_not_used(tmp_path, edited_file):
     shutil.copytree(ROOT / "common", pkg, ignore=shutil.ignore_patterns("__pycache__"))
     edited = pkg / edited_file
     edited.write_text(edited.read_text() + "\n# EDITED_AFTER_BUILD\n")
-    module = "common." + edited_file.split(".")[0]
+    module = "common." + edited_file.split(".")[0].replace("/", ".")
     env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
     env["PYTHONPATH"] = str(tmp_path)
     code = (
@@ -125,8 +126,42 @@ def test_missing_extension_sends_all_to_their_sources(tmp_path):
     """One extension missing (its build failed): the others cannot be used without it."""
     pkg = tmp_path / "common"
     shutil.copytree(ROOT / "common", pkg, ignore=shutil.ignore_patterns("__pycache__"))
-    for ext in pkg.glob("robots.*.so"):
+    for ext in pkg.glob("model/robots.*.so"):
         ext.unlink()
     env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
     env["PYTHONPATH"] = str(tmp_path)
     assert not any(_mode(env, tmp_path).values())
+
+
+def test_declarations_follow_the_sources():
+    """The .pxd files are derived from the sources: regenerating them changes nothing."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.pxdgen", "--check"], capture_output=True, text=True, cwd=ROOT
+    )
+    if accel.build_mode() == "compiled":
+        assert proc.returncode == 0, proc.stdout
+    from tools.pxdgen import generate, project_sources
+
+    texts = generate(project_sources(str(ROOT), accel.COMPILED_MODULES), str(ROOT))
+    slave = texts["common.station.slave"]
+    # records: read-only C fields typed from the annotations
+    assert "cdef class SlaveCoreState:" in slave
+    assert "    cdef readonly DobState dob" in slave
+    assert "    cdef readonly tuple tau_prev" in slave
+    assert "    cdef readonly bint holding" in slave
+    assert "    cdef readonly object k" in slave  # Int stays a Python int
+    # ccall functions: cpdef, compiled classes typed, cimported across modules
+    assert "from common.messages cimport Command, Feedback, SlaveState" in slave
+    assert "cpdef tuple slave_period(SlaveParams params, SlaveCoreState state," in slave
+    robots = texts["common.model.robots"]
+    assert "cpdef (double, double) position_floats(self, double q1, double q2)" in robots
+    assert "    cdef double[::1] _q_view" in robots  # C-only types stay private
+
+
+def test_generator_refuses_ambiguous_annotations(tmp_path):
+    from tools.pxdgen import generate
+
+    src = tmp_path / "m.py"
+    src.write_text("import cython\n\n@cython.ccall\ndef f(x: int) -> float:\n    return 1.0\n")
+    with pytest.raises(SyntaxError, match="Int, not int"):
+        generate({"m": str(src)})

@@ -1,4 +1,4 @@
-"""Tests for common.channel: seeded, effect sizes against closed forms and netem.md tables."""
+"""Tests for common.channel: seeded, effect sizes against closed forms (docs/channel.md)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from common.channel import (
+from common.channel.models import (
     DEFAULT_PROFILE,
     Ar1Delay,
     BernoulliLoss,
@@ -22,19 +24,31 @@ from common.channel import (
     TraceDelay,
     UniformDelay,
     delay_moments,
-    describe,
-    draw,
     draw_detailed,
-    format_spec,
-    is_newer,
-    keep_newest,
-    load_trace_csv,
-    parse_delay_spec,
-    parse_profile_argument,
-    profile_from_dict,
     trace_delay_s,
 )
+from common.channel.spec import (
+    describe,
+    format_spec,
+    parse_trace_csv,
+    profile_from_dict,
+)
+from common.channel.spec import parse_delay_spec as parse_spec_text
+from common.channel.spec import parse_profile_argument as parse_text
 from common.errors import UserError
+from plumbing.files import load_profiles as parse_profile_argument
+from plumbing.files import read_profile_file
+
+
+def parse_delay_spec(text):
+    """A SPEC, its trace file (if any) read as the commands read it."""
+    return parse_spec_text(text, read_profile_file)
+
+
+def draw(profile, state, t_in_ns, rngs):
+    res = draw_detailed(profile, state, t_in_ns, rngs)
+    return res.state, res.release_ns
+
 
 NS = 1_000_000_000
 
@@ -135,7 +149,7 @@ def test_ar1_uses_time_since_previous_draw():
 
 
 def test_ar1_inversions_at_100hz_tau_1s():
-    # netem.md 1.4: 0.23 % adjacent inversions at 100 Hz, tau = 1 s
+    # docs/channel.md: 0.23 % adjacent inversions at 100 Hz, tau = 1 s
     res = run(parse_delay_spec("ar1:0.5,0.025,1.0"), 200_000, 100)
     assert adjacent_inversions(res) == pytest.approx(0.0023, abs=0.0006)
 
@@ -328,8 +342,8 @@ def test_delay_line_order_ties_and_capacity():
     assert line.dropped == 1
     assert len(line) == 3
     assert line.next_release_ns() == 10
-    assert line.pop_due(9) == []
-    assert line.pop_due(10) == ["a", "b"]
+    assert line.pop_due_entries(9) == []
+    assert line.pop_due_entries(10) == [(10, "a"), (10, "b")]
     assert line.pop_due_entries(100) == [(30, "c")]
     assert len(line) == 0
     with pytest.raises(UserError):
@@ -346,24 +360,9 @@ def test_delay_line_with_channel_preserves_release_order():
     now = 0
     while len(line):
         now = line.next_release_ns()
-        out.extend(line.pop_due(now))
+        out.extend(item for _, item in line.pop_due_entries(now))
     rel_sorted = sorted(((r[0], k) for k, (_, r) in enumerate(res)))
     assert out == [k for _, k in rel_sorted]
-
-
-def test_receiver_rule():
-    assert is_newer(None, 0)
-    assert is_newer(3, 4)
-    assert not is_newer(4, 4)
-    assert not is_newer(5, 4)
-    newest = None
-    applied = []
-    for seq in [0, 2, 1, 3, 3, 7, 5]:
-        ok, newest = keep_newest(newest, seq)
-        if ok:
-            applied.append(seq)
-    assert applied == [0, 2, 3, 7]
-    assert newest == 7
 
 
 # ----------------------------------------------------------------------------- parsing
@@ -491,7 +490,7 @@ def test_bad_trace_csv(tmp_path, content, fragment):
     assert fragment in str(info.value)
     assert "\n" not in str(info.value)
     with pytest.raises(UserError):
-        load_trace_csv(path)
+        parse_trace_csv(content, str(path))
 
 
 @pytest.mark.parametrize(
@@ -533,3 +532,62 @@ def test_bad_values_in_constructors_and_dicts():
         profile_from_dict({"delay": {"model": "warp"}})
     with pytest.raises(UserError):
         profile_from_dict({"bogus": 1})
+
+
+# ----------------------------------------------------------------------------- properties
+
+_SECONDS = st.floats(0.0, 2.0, allow_nan=False)
+_PROB = st.floats(0.0, 1.0, allow_nan=False)
+delay_models = st.one_of(
+    st.builds(ConstantDelay, _SECONDS),
+    st.builds(GaussianDelay, _SECONDS, st.floats(0.0, 0.2)),
+    st.tuples(_SECONDS, _SECONDS).map(lambda ab: UniformDelay(min(ab), max(ab))),
+    st.builds(Ar1Delay, _SECONDS, st.floats(0.0, 0.2), st.floats(0.01, 5.0)),
+)
+losses = st.one_of(
+    st.none(),
+    st.builds(BernoulliLoss, _PROB),
+    st.builds(GilbertElliottLoss, _PROB, _PROB, _PROB, _PROB),
+)
+profiles = st.builds(
+    ChannelProfile,
+    delay=delay_models,
+    loss=losses,
+    duplicate_probability=_PROB,
+    ordering=st.sampled_from(["independent", "fifo"]),
+    min_delay_s=st.floats(0.0, 0.5),
+)
+
+
+@given(profiles)
+def test_spec_round_trip_of_any_profile(profile):
+    assert parse_text(format_spec(profile)) == (profile, profile)
+    assert profile_from_dict(json.loads(json.dumps(describe(profile)))) == profile
+
+
+@given(profiles, st.integers(0, 2**32))
+def test_draws_of_any_profile_obey_the_semantics(profile, seed):
+    rngs = ChannelRngs.from_seed(seed, "m2s")
+    state = ChannelState()
+    last_release = None
+    for k in range(50):
+        t_in = k * 1_000_000
+        res = draw_detailed(profile, state, t_in, rngs)
+        state = res.state
+        assert len(res.release_ns) == (0 if res.lost else len(res.delay_ns))
+        assert len(res.delay_ns) in (1, 2)
+        for release, delay in zip(res.release_ns, res.delay_ns, strict=False):
+            assert delay >= round(profile.min_delay_s * NS)  # the lower clamp
+            assert release >= t_in + delay  # FIFO only ever holds a message longer
+            if profile.ordering == "fifo" and last_release is not None:
+                assert release >= last_release  # never reorders
+            last_release = release if last_release is None else max(last_release, release)
+        if isinstance(profile.loss, BernoulliLoss) and profile.loss.probability == 1.0:
+            assert res.lost
+
+
+def test_a_spec_naming_a_file_needs_a_reader():
+    with pytest.raises(UserError, match="no file reader"):
+        parse_text("trace:some.csv")
+    with pytest.raises(UserError, match="no file reader"):
+        parse_text("profile.toml")

@@ -1,26 +1,27 @@
 """DOB (Lemma 1), SMO (Lemma 2, eq. 25 sign), controllers and the station cores."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from common.config import Config, resolve
-from common.controllers import make_controller
-from common.core import (
-    AppliedCommand,
-    PlayoutBuffer,
+from common.control.controllers import make_controller
+from common.control.dob import dob_init, dob_params, dob_step
+from common.control.smo import sliding_variable, smo_init, smo_params, smo_step, zoh_coefficients
+from common.errors import UserError
+from common.messages import Command
+from common.model.robots import make_robot
+from common.station.build import device_robot, nominal_model, slave_params
+from common.station.playout import PlayoutBuffer
+from common.station.slave import (
     check_command,
     slave_apply,
     slave_init,
     slave_receive,
     slave_step,
 )
-from common.dob import dob_init, dob_params, dob_step
-from common.errors import UserError
-from common.robots import make_robot
-from common.setup import device_robot, nominal_model, slave_params
-from common.smo import sliding_variable, smo_init, smo_params, smo_step, zoh_coefficients
 
 DT = 1e-3
 DT_NS = 1_000_000
@@ -54,7 +55,7 @@ def _run_joint(robot_kind, use_dob, steps=3000, disturbance=(0.0, 0.0), sine=(0.
     sp = slave_params(cfg)
     q = robot.home_q.copy()
     dq = np.zeros(2)
-    state = slave_init(sp, tuple(q))
+    state = slave_init(sp, tuple(q), 1)
     warm = 1000
     # torque of a smooth 0.2 rad motion q_d = A (1 - cos w t) of the nominal joint
     amp, w1, w2 = 0.1, 2 * math.pi * 0.7, 2 * math.pi * 0.4
@@ -72,7 +73,7 @@ def _run_joint(robot_kind, use_dob, steps=3000, disturbance=(0.0, 0.0), sine=(0.
                 start = (q.copy(), dq.copy())
             u_seq.append(u)
             q_log.append(q.copy())
-        cmd = AppliedCommand(1, k, k * DT_NS, u, (0, 0), (0, 0), (0, 0), (0, 0), int(use_dob))
+        cmd = Command(k * DT_NS, 1, k, u, (0, 0), (0, 0), (0, 0), (0, 0), int(use_dob))
         state, reason = slave_receive(sp, state, cmd, k * DT_NS)
         assert reason == ""
         state = slave_apply(state, cmd, k * DT_NS)
@@ -133,7 +134,7 @@ def _lemma2(switching_sign, steps=8000, T1=0.3, T2=0.2):
     w = [[0.0, 0.0]]
     u_hist = []
     # Observer starts wrong: offset intermediate position and a wrong velocity prediction.
-    st = smo_init((0.0, 0.0))._replace(p_hat=(0.01, -0.01), w_e=(0.5, -0.3))
+    st = dataclasses.replace(smo_init((0.0, 0.0)), p_hat=(0.01, -0.01), w_e=(0.5, -0.3))
     w_e, sigma = [], []
     for k in range(steps):
         t = k * DT
@@ -203,10 +204,10 @@ def test_unknown_method_is_user_error():
 
 
 def _cmd(seq, tau=(0.0, 0.0), epoch=1, stamp=None):
-    return AppliedCommand(
+    return Command(
+        seq * DT_NS if stamp is None else stamp,
         epoch,
         seq,
-        seq * DT_NS if stamp is None else stamp,
         tau,
         (0, 0),
         (0, 0),
@@ -218,7 +219,7 @@ def _cmd(seq, tau=(0.0, 0.0), epoch=1, stamp=None):
 
 def test_slave_rejects_bad_commands_and_counts_them():
     sp = slave_params(Config())
-    st = slave_init(sp, (0.6, 2.5))
+    st = slave_init(sp, (0.6, 2.5), 1)
     st, r = slave_receive(sp, st, _cmd(5), 5 * DT_NS)
     assert r == ""
     st = slave_apply(st, _cmd(5), 5 * DT_NS)
@@ -239,7 +240,7 @@ def test_slave_rejects_bad_commands_and_counts_them():
 
 def test_watchdog_holds_and_resumes():
     sp = slave_params(Config())
-    st = slave_init(sp, (0.6, 2.5))
+    st = slave_init(sp, (0.6, 2.5), 1)
     st = slave_apply(st, _cmd(0), 0)
     st, out = slave_step(sp, st, 0, (0.6, 2.5), (0, 0))
     assert not st.holding
@@ -287,7 +288,7 @@ def test_command_age_is_independent_of_the_clock_offset_between_hosts():
     max_command_age longer than the fastest one is stale."""
     sp = slave_params(Config())
     offset = -5000 * 10**9  # master clock far behind the slave's
-    st = slave_init(sp, (0.6, 2.5))
+    st = slave_init(sp, (0.6, 2.5), 1)
     for seq in range(50):
         t = seq * DT_NS + 500 * DT_NS  # 0.5 s transit
         cmd = _cmd(seq, stamp=seq * DT_NS + offset)
@@ -298,3 +299,15 @@ def test_command_age_is_independent_of_the_clock_offset_between_hosts():
     t_late = 60 * DT_NS + 500 * DT_NS + sp.max_command_age_ns + DT_NS
     assert check_command(sp, st, late, t_late) == "too-old"
     assert check_command(sp, st, late, 60 * DT_NS + 600 * DT_NS) == ""
+
+
+def test_playout_buffer_takes_the_same_seq_twice():
+    """A replayed or duplicated message (same seq) is held beside the first, not compared."""
+    buf = PlayoutBuffer(DT_NS, 10 * DT_NS)
+    first, a, b = _cmd(3), _cmd(5), _cmd(5, tau=(1.0, 0.0))
+    buf.push(3, first, 3 * DT_NS)
+    buf.push(5, a, 3 * DT_NS)  # heap: seq 3, seq 5 (second item)
+    assert buf.pop_due(3 * DT_NS + 10 * DT_NS) is first  # seq 5 still waits (1 item left)
+    buf.push(5, b, 13 * DT_NS)  # same seq as the waiting one, pushed as the second item
+    assert buf.pop_due(40 * DT_NS) is b  # the newest of the due ones
+    assert len(buf) == 0

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
 import pytest
 
-from common.channel import parse_profile_argument
 from common.config import resolve
-from common.metrics import tracking_metrics
 from common.sim import run as sim_run
-from master_station.demo import main as demo_main
+from common.summary import summarize
 from netem.probe import free_port
+from plumbing.files import load_profiles
+from tools.demo import main as demo_main
 
 SETS = ["reference.draw_s=6", "reference.hold_s=3"]
 
@@ -24,7 +25,7 @@ def test_demo_tracks_like_the_simulator(tmp_path):
     argv = [
         sys.executable,
         "-m",
-        "master_station.demo",
+        "tools.demo",
         "--out",
         str(out),
         "--listen",
@@ -37,18 +38,8 @@ def test_demo_tracks_like_the_simulator(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     for name in ("relay.mcap", "slave.mcap", "master.mcap"):
         assert (out / name).stat().st_size > 0
-    m2s, s2m = parse_profile_argument("gaussian:0.5,0.025")
-    log = sim_run(resolve(None, SETS), m2s, s2m).log
-    sim = tracking_metrics(
-        dt_s=log.dt_s,
-        q_m=log.q_m,
-        x_m=log.x_m,
-        p_est=log.p_est,
-        q_s=log.q_s,
-        x_s=log.x_s,
-        tau_s=log.tau_s,
-        cmd_seq=log.cmd_seq,
-    )
+    m2s, s2m = load_profiles("gaussian:0.5,0.025")
+    sim = summarize(sim_run(resolve(None, SETS), m2s, s2m))
     print(json.dumps(summary, indent=1))
     assert summary["stable"]
     assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]
@@ -75,5 +66,5 @@ def test_demo_bad_flags(argv, capsys, tmp_path, monkeypatch):
     assert demo_main(argv) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1
-    assert lines[0].startswith("error: ")
+    assert re.match(r"teleop-[a-z]+: error: ", lines[0]), lines[0]
     assert not (tmp_path / "d").exists()

@@ -23,9 +23,9 @@ import pytest
 from test_netns import PORT, RELAY_M, RELAY_S, NsProc, _exe, _ip, three_hosts  # noqa: F401
 from test_stations import Proc, records, wait_for
 
-from common.logread import decode_record, iter_records, read_metadata
 from common.messages import FEEDBACK_FLAG_WATCHDOG_HOLD, keys
 from netem.probe import free_port
+from plumbing.logread import decode_record, iter_records, read_metadata
 
 PAIR = "f1"
 K = keys(PAIR)

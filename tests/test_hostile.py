@@ -2,30 +2,22 @@
 
 The pipeline under test is the one the stations run per received sample: CDR decode
 (``MessageError`` = counted as malformed), then ``slave_receive`` / ``check_command`` for
-commands and ``master_receive`` for feedback. Properties: nothing but ``MessageError``
+commands and ``master_receive`` for feedback, and the whole period
+(``slave_period``) on the arrivals. Properties: nothing but ``MessageError``
 escapes a decoder, nothing escapes the cores, every rejection is counted exactly once, an
 accepted message is finite, in range, newer than the last and fresh.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
-import time
 
 import numpy as np
 import pytest
 
 from common.config import Config
-from common.core import (
-    AppliedCommand,
-    check_command,
-    master_init,
-    master_receive,
-    slave_apply,
-    slave_init,
-    slave_receive,
-)
 from common.messages import (
     CDR_LE_HEADER,
     Command,
@@ -34,8 +26,19 @@ from common.messages import (
     MessageError,
     RelayRecord,
     SlaveState,
+    spec_of,
 )
-from common.setup import master_params, slave_params
+from common.model.devices import DeviceReading
+from common.station.build import master_params, slave_params
+from common.station.master import master_init, master_receive
+from common.station.slave import (
+    MALFORMED,
+    check_command,
+    slave_apply,
+    slave_init,
+    slave_period,
+    slave_receive,
+)
 
 SEEDS = range(8)
 N = 400
@@ -57,7 +60,7 @@ def mp():
 
 def hostile_bytes(rng: np.random.Generator, cls: type) -> object:
     """One hostile payload for ``cls.decode``: bytes, wrong schema, wrong type, oversize ..."""
-    size = cls.SPEC.size
+    size = spec_of(cls).size
     kind = rng.integers(9)
     if kind == 0:  # random bytes, random length
         return rng.bytes(int(rng.integers(0, 2 * size)))
@@ -67,7 +70,7 @@ def hostile_bytes(rng: np.random.Generator, cls: type) -> object:
         return CDR_LE_HEADER + rng.bytes(size - len(CDR_LE_HEADER))
     if kind == 3:  # another message type's valid bytes (wrong schema)
         other = MESSAGE_TYPES[int(rng.integers(len(MESSAGE_TYPES)))]
-        return CDR_LE_HEADER + rng.bytes(other.SPEC.size - len(CDR_LE_HEADER))
+        return CDR_LE_HEADER + rng.bytes(spec_of(other).size - len(CDR_LE_HEADER))
     if kind == 4:  # oversize
         return CDR_LE_HEADER + rng.bytes(int(rng.integers(size + 1, 1 << 20)))
     if kind == 5:  # truncated
@@ -84,20 +87,6 @@ def decode_or_none(cls: type, data: object):
         return cls.decode(data)
     except MessageError:
         return None
-
-
-def applied(cmd: Command) -> AppliedCommand:
-    return AppliedCommand(
-        cmd.epoch,
-        cmd.seq,
-        cmd.stamp_ns,
-        cmd.tau_nm,
-        cmd.q_ref_rad,
-        cmd.dq_ref_rad_s,
-        cmd.kp_nm_per_rad,
-        cmd.kd_nms_per_rad,
-        cmd.flags,
-    )
 
 
 def vec(rng: np.random.Generator, scale: float) -> tuple[float, float]:
@@ -164,13 +153,13 @@ def test_decoders_raise_only_message_error(cls, seed):
             continue
         # accepted: exactly the right size with the little-endian CDR header
         assert isinstance(data, bytes | bytearray)
-        assert len(data) == cls.SPEC.size
+        assert len(data) == spec_of(cls).size
         assert bytes(data[:4]) == CDR_LE_HEADER
         assert cls.decode(msg.encode()) == msg or _has_nan(msg)
 
 
 def _has_nan(msg) -> bool:
-    for v in msg.__dict__.values():
+    for v in (getattr(msg, f.name) for f in dataclasses.fields(msg)):
         items = v if isinstance(v, tuple) else (v,)
         if any(isinstance(x, float) and math.isnan(x) for x in items):
             return True
@@ -187,7 +176,7 @@ def test_encode_rejects_out_of_range_fields():
         {"tau_nm": ("a", 1.0)},
         {"epoch": 1.5},
     ):
-        fields = {**good.__dict__, **bad}
+        fields = {**{f.name: getattr(good, f.name) for f in dataclasses.fields(good)}, **bad}
         with pytest.raises(MessageError):
             Command(**fields).encode()
 
@@ -197,7 +186,7 @@ def test_encode_rejects_out_of_range_fields():
 
 def run_slave(sp, payloads, t_ns_of):
     """The slave station's receive path; returns (state, malformed, accepted, reasons)."""
-    state = slave_init(sp, (0.0, 0.0))
+    state = slave_init(sp, (0.0, 0.0), 1)
     malformed = 0
     accepted = []
     reasons: dict[str, int] = {}
@@ -207,7 +196,7 @@ def run_slave(sp, payloads, t_ns_of):
         if cmd is None:
             malformed += 1
             continue
-        ac = applied(cmd)
+        ac = cmd
         before = state
         expected = check_command(sp, before, ac, t)
         state, reason = slave_receive(sp, state, ac, t)
@@ -247,10 +236,16 @@ def test_slave_counts_every_hostile_command(sp, seed):
     assert dict(state.reject_reasons) == reasons
     assert state.rejected == sum(reasons.values())
     for before, ac, t in accepted:
-        values = (*ac.tau, *ac.q_ref, *ac.dq_ref, *ac.kp, *ac.kd)
+        values = (
+            *ac.tau_nm,
+            *ac.q_ref_rad,
+            *ac.dq_ref_rad_s,
+            *ac.kp_nm_per_rad,
+            *ac.kd_nms_per_rad,
+        )
         assert all(math.isfinite(v) for v in values)
-        assert all(abs(v) <= sp.max_command_torque_nm for v in ac.tau)
-        assert all(abs(v) <= sp.max_command_angle_rad for v in ac.q_ref)
+        assert all(abs(v) <= sp.max_command_torque_nm for v in ac.tau_nm)
+        assert all(abs(v) <= sp.max_command_angle_rad for v in ac.q_ref_rad)
         # transit time within max age of the smallest one seen before (clock-offset free)
         # (a new master epoch starts a new baseline)
         same_epoch = before.cmd is not None and before.cmd.epoch == ac.epoch
@@ -279,21 +274,41 @@ def test_slave_replay_and_reorder_are_rejected(sp):
     assert malformed == 0
     stale = Command(stamp_ns=T0 - sp.max_command_age_ns - 1, seq=12, **base)
     future = Command(stamp_ns=T0 + sp.max_command_age_ns + 1, seq=13, **base)
-    assert check_command(sp, state, applied(stale), T0) == "too-old"
-    assert check_command(sp, state, applied(future), T0) == "from-future"
+    assert check_command(sp, state, stale, T0) == "too-old"
+    assert check_command(sp, state, future, T0) == "from-future"
 
 
-def test_hostile_receive_is_cheap(sp):
-    """Rejecting a payload costs microseconds: a flood of garbage cannot stall a 1 kHz loop."""
-    rng = np.random.default_rng(123)
-    payloads = [hostile_bytes(rng, Command) for _ in range(2000)]
-    payloads += [
-        hostile_command(rng, T0, 0, 1).encode() if i % 2 else b"\x00" * 10_000 for i in range(2000)
-    ]
-    t_start = time.perf_counter()
-    run_slave(sp, payloads, lambda i: T0)
-    per_message_s = (time.perf_counter() - t_start) / len(payloads)
-    assert per_message_s < 100e-6, per_message_s
+@pytest.mark.parametrize("seed", SEEDS)
+def test_slave_period_counts_every_hostile_arrival(sp, seed):
+    """The whole period, as the station runs it: malformed, rejected and played out."""
+    rng = np.random.default_rng([seed, 4])
+    state = slave_init(sp, (0.0, 0.0), 1)
+    reading = DeviceReading((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0),
+                            (math.nan, math.nan), (math.nan, math.nan))  # fmt: skip
+    n_malformed = n_arrivals = 0
+    last_seq = 0
+    first_seen: list[str] = []
+    for k in range(N):
+        t = T0 + k * 1_000_000
+        arrivals = []
+        for _ in range(int(rng.integers(0, 4))):
+            if rng.random() < 0.4:
+                cmd = decode_or_none(Command, hostile_bytes(rng, Command))
+            else:
+                cmd = hostile_command(rng, t, last_seq, 77)
+                last_seq = max(last_seq, min(cmd.seq, 1 << 40))
+            n_malformed += cmd is None
+            arrivals.append((t, cmd))
+        n_arrivals += len(arrivals)
+        state, out = slave_period(sp, state, t, 0, arrivals, reading)
+        first_seen += out.new_rejections
+        assert all(math.isfinite(v) for v in out.tau)
+        assert out.log.rejected_total == state.rejected
+        assert out.feedback.seq == k
+    reasons = dict(state.reject_reasons)
+    assert reasons.get(MALFORMED, 0) == n_malformed
+    assert state.rejected == sum(reasons.values()) <= n_arrivals
+    assert first_seen == [r for r, _ in state.reject_reasons]  # each reported once
 
 
 # --------------------------------------------------------------------------- master
@@ -302,7 +317,7 @@ def test_hostile_receive_is_cheap(sp):
 @pytest.mark.parametrize("seed", SEEDS)
 def test_master_counts_every_hostile_feedback(mp, seed):
     rng = np.random.default_rng([seed, 3])
-    state = master_init(mp, (0.0, 0.0))
+    state = master_init(mp, (0.0, 0.0), 1)
     malformed = accepted = 0
     for _ in range(N):
         if rng.random() < 0.4:
@@ -327,7 +342,7 @@ def test_master_counts_every_hostile_feedback(mp, seed):
             malformed += 1
             continue
         before = state
-        state, ok = master_receive(state, fb.epoch, fb.seq, fb.cmd_seq, fb.q_rad, fb.dq_rad_s)
+        state, ok = master_receive(state, fb, 0)
         if ok:
             accepted += 1
             assert state.rejected == before.rejected

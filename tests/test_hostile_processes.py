@@ -31,13 +31,14 @@ import pytest
 from test_faults import check_station_logs, topic_counts
 from test_stations import Proc, wait_for
 
-from common.channel import parse_profile_argument
 from common.config import resolve
-from common.logread import iter_records, read_metadata
-from common.messages import Command, Feedback, MasterState, MessageError, SlaveState, keys
-from common.metrics import tracking_metrics
+from common.messages import Command, Feedback, MessageError, SlaveState, keys
 from common.sim import run as sim_run
+from common.summary import summarize
 from netem.probe import free_port
+from plumbing.files import load_profiles
+from plumbing.logread import iter_records, read_metadata
+from tools.demo import summarize as demo_summary
 
 PAIR = "f1"  # check_station_logs (test_faults) reads this pair
 K = keys(PAIR)
@@ -56,7 +57,7 @@ ROGUE = r"""
 import dataclasses, hashlib, json, math, sys, threading, time
 import numpy as np
 import zenoh
-from common.messages import Command, Feedback, MessageError, keys
+from common.messages import Command, Feedback, MessageError, keys, spec_of
 
 ep, pair, n_total, flood_s, out_path = (
     sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
@@ -74,7 +75,7 @@ lock = threading.Lock()
 def sniff(store, cls):
     def cb(sample):
         data = sample.payload.to_bytes()
-        if len(data) != cls.SPEC.size or hashlib.sha1(data).digest() in mine:
+        if len(data) != spec_of(cls).size or hashlib.sha1(data).digest() in mine:
             return
         try:
             m = cls.decode(data)
@@ -214,7 +215,7 @@ print("rogue done", len(sent), flush=True)
 """
 
 _REJ_RE = re.compile(r"rejected commands (\d+) \(([^)]*)\)")
-_MASTER_MALFORMED_RE = re.compile(r"malformed feedback (\d+)")
+_MASTER_MALFORMED_RE = re.compile(r"rejected feedback \d+ \([^)]*malformed=(\d+)")
 _TIMING_RE = re.compile(r"within \+-0\.5 ms ([0-9.]+) %")
 _RELAY_RE = re.compile(
     r"teleop-netem (m2s|s2m): in=(\d+) out=(\d+) .*? shed=(\d+) .*? errors=(\d+)"
@@ -261,27 +262,6 @@ def expected_verdicts(
         hostile += 1
         verdicts["malformed" if entry["expect"] == "malformed" else entry["expect"]] += 1
     return verdicts, hostile, legit
-
-
-def tracking(tmp: Path) -> dict:
-    """The demo's tracking metrics (``master_station.demo.summarize``, first part)."""
-    ms = decoded(tmp / "master.mcap", K.master_state, MasterState)
-    ss = decoded(tmp / "slave.mcap", K.slave_state, SlaveState)
-    n = max(m.seq for m in ms) + 1
-    q_m, x_m, p_est = (np.full((n, 2), np.nan) for _ in range(3))
-    for m in ms:
-        q_m[m.seq], x_m[m.seq], p_est[m.seq] = m.q_rad, m.x_m, m.p_e_rad
-    win = [s for s in ss if ms[0].stamp_ns <= s.stamp_ns <= ms[-1].stamp_ns]
-    return tracking_metrics(
-        dt_s=PERIOD_NS / NS,
-        q_m=q_m,
-        x_m=x_m,
-        p_est=p_est,
-        q_s=np.array([s.q_rad for s in win]).reshape(-1, 2),
-        x_s=np.array([s.x_m for s in win]).reshape(-1, 2),
-        tau_s=np.array([s.tau_nm for s in win]).reshape(-1, 2),
-        cmd_seq=np.array([s.cmd_seq for s in win], dtype=np.int64),
-    )
 
 
 @pytest.mark.slow
@@ -440,19 +420,9 @@ def test_hostile_flood_on_both_keys(tmp_path):
     res["oversize_received"] = int(big.size)
 
     # -- tracking, against the simulator with the same settings
-    trk = tracking(tmp_path)
-    m2s, s2m = parse_profile_argument(DELAY)
-    log = sim_run(resolve(None, SETS, method=METHOD), m2s, s2m).log
-    sim = tracking_metrics(
-        dt_s=log.dt_s,
-        q_m=log.q_m,
-        x_m=log.x_m,
-        p_est=log.p_est,
-        q_s=log.q_s,
-        x_s=log.x_s,
-        tau_s=log.tau_s,
-        cmd_seq=log.cmd_seq,
-    )
+    trk = demo_summary(tmp_path, PAIR, 0.0)[0]  # the demo's figures of these logs
+    m2s, s2m = load_profiles(DELAY)
+    sim = summarize(sim_run(resolve(None, SETS, method=METHOD), m2s, s2m))
     res["delay_aligned_rms_rad"] = trk["delay_aligned_rms_rad"]
     res["delay_aligned_max_rad"] = trk["delay_aligned_max_rad"]
     res["sim_delay_aligned_rms_rad"] = sim["delay_aligned_rms_rad"]

@@ -1,10 +1,13 @@
 """Wire format of common.messages: golden bytes, round trips, hostile inputs."""
 
+import dataclasses
 import math
 import struct
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from common.errors import UserError
 from common.messages import (
@@ -17,9 +20,8 @@ from common.messages import (
     RelayRecord,
     SlaveState,
     by_schema_name,
-    decode,
-    encode,
     keys,
+    spec_of,
     topics,
     validate_pair,
 )
@@ -68,7 +70,7 @@ uint64 flags
 
 def random_message(cls, rng):
     values = {}
-    for name, ros2 in cls.SPEC.fields:
+    for name, ros2 in spec_of(cls).fields:
         if ros2 == "int64":
             values[name] = int(rng.integers(-(2**63), 2**63 - 1, endpoint=True))
         elif ros2 == "uint64":
@@ -80,13 +82,31 @@ def random_message(cls, rng):
     return cls(**values)
 
 
+_FLOATS = st.floats(allow_nan=False, width=64)
+_FIELD = {
+    "int64": st.integers(-(2**63), 2**63 - 1),
+    "uint64": st.integers(0, 2**64 - 1),
+    "float64": _FLOATS,
+    "float64[2]": st.tuples(_FLOATS, _FLOATS),
+}
+
+
+def messages(cls):
+    """Any valid message of ``cls`` (every field over its whole wire range)."""
+    return st.builds(cls, **{name: _FIELD[ros2] for name, ros2 in spec_of(cls).fields})
+
+
+def fields_of(msg):
+    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+
+
 def test_golden_command_bytes():
     assert GOLDEN_COMMAND.encode() == bytes.fromhex(GOLDEN_COMMAND_HEX)
     assert Command.decode(bytes.fromhex(GOLDEN_COMMAND_HEX)) == GOLDEN_COMMAND
 
 
 def test_golden_command_schema():
-    spec = Command.SPEC
+    spec = spec_of(Command)
     assert spec.schema_name == "teleop_msgs/msg/Command"
     assert spec.schema_text == GOLDEN_COMMAND_SCHEMA
     assert spec.size == 116
@@ -94,7 +114,7 @@ def test_golden_command_schema():
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES)
 def test_layout_has_no_padding(cls):
-    spec = cls.SPEC
+    spec = spec_of(cls)
     n_words = sum(2 if t == "float64[2]" else 1 for _, t in spec.fields)
     assert spec.size == len(CDR_LE_HEADER) + 8 * n_words
     assert [f for f, _ in spec.fields] == list(cls.__dataclass_fields__)
@@ -103,7 +123,7 @@ def test_layout_has_no_padding(cls):
 
 
 def test_sizes_distinct_so_wrong_type_is_caught_by_length():
-    sizes = [t.SPEC.size for t in MESSAGE_TYPES]
+    sizes = [spec_of(t).size for t in MESSAGE_TYPES]
     assert len(set(sizes)) == len(sizes)
     data = GOLDEN_COMMAND.encode()
     for cls in (Feedback, MasterState, SlaveState, RelayRecord):
@@ -111,25 +131,27 @@ def test_sizes_distinct_so_wrong_type_is_caught_by_length():
             cls.decode(data)
 
 
-@pytest.mark.parametrize("seed", range(5))
 @pytest.mark.parametrize("cls", MESSAGE_TYPES)
-def test_round_trip(cls, seed):
-    msg = random_message(cls, np.random.default_rng(seed))
-    data = encode(msg)
-    assert type(data) is bytes
-    assert len(data) == cls.SPEC.size
-    out = decode(cls, data)
-    assert out == msg
-    assert type(out) is cls
-    assert hash(out) == hash(msg)
-    assert cls.decode(bytearray(data)) == msg
-    assert cls.decode(memoryview(data)) == msg
+def test_round_trip(cls):
+    @given(messages(cls))
+    def check(msg):
+        data = msg.encode()
+        assert type(data) is bytes
+        assert len(data) == spec_of(cls).size
+        out = cls.decode(data)
+        assert out == msg
+        assert type(out) is cls
+        assert hash(out) == hash(msg)
+        assert cls.decode(bytearray(data)) == msg
+        assert cls.decode(memoryview(data)) == msg
+
+    check()
 
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES)
 def test_extremes_and_non_finite_are_decoded_not_judged(cls):
     values = {}
-    for name, ros2 in cls.SPEC.fields:
+    for name, ros2 in spec_of(cls).fields:
         values[name] = {
             "int64": -(2**63),
             "uint64": 2**64 - 1,
@@ -138,7 +160,7 @@ def test_extremes_and_non_finite_are_decoded_not_judged(cls):
     msg = cls(**values)
     out = cls.decode(msg.encode())
     assert out.encode() == msg.encode()
-    for name, ros2 in cls.SPEC.fields:
+    for name, ros2 in spec_of(cls).fields:
         if ros2 == "float64[2]":
             assert math.isnan(getattr(out, name)[0])
             assert getattr(out, name)[1] == -math.inf
@@ -148,7 +170,7 @@ def test_extremes_and_non_finite_are_decoded_not_judged(cls):
 
 def test_numpy_arrays_are_accepted_by_encode():
     q = np.array([0.5, 0.0])
-    msg = Command(**{**vars(GOLDEN_COMMAND), "q_ref_rad": q, "seq": np.uint64(2)})
+    msg = Command(**{**fields_of(GOLDEN_COMMAND), "q_ref_rad": q, "seq": np.uint64(2)})
     assert msg.encode() == GOLDEN_COMMAND.encode()
     out = Command.decode(msg.encode())
     assert out.q_ref_rad == (0.5, 0.0)
@@ -171,7 +193,7 @@ def test_numpy_arrays_are_accepted_by_encode():
     ],
 )
 def test_encode_rejects_bad_fields(change):
-    msg = Command(**{**vars(GOLDEN_COMMAND), **change})
+    msg = Command(**{**fields_of(GOLDEN_COMMAND), **change})
     with pytest.raises(MessageError, match="^Command: cannot encode"):
         msg.encode()
 
@@ -222,28 +244,24 @@ def test_wrong_python_type_rejected(cls, data):
         cls.decode(data)
 
 
-@pytest.mark.parametrize("seed", range(20))
-def test_random_bytes_only_raise_message_error(seed):
-    rng = np.random.default_rng(seed)
-    for _ in range(200):
-        n = int(rng.integers(0, 300))
-        data = rng.bytes(n)
-        if rng.random() < 0.5:
-            data = CDR_LE_HEADER + data  # get past the header check more often
-        for cls in MESSAGE_TYPES:
-            if len(data) == cls.SPEC.size and data[:4] == CDR_LE_HEADER:
-                assert cls.decode(data).encode() == data
-                continue
-            with pytest.raises(MessageError) as info:
-                cls.decode(data)
-            assert str(info.value).startswith(cls.__name__)
-            assert "\n" not in str(info.value)
+@given(st.binary(max_size=300), st.booleans())
+def test_random_bytes_only_raise_message_error(data, with_header):
+    if with_header:
+        data = CDR_LE_HEADER + data  # get past the header check more often
+    for cls in MESSAGE_TYPES:
+        if len(data) == spec_of(cls).size and data[:4] == CDR_LE_HEADER:
+            assert cls.decode(data).encode() == data
+            continue
+        with pytest.raises(MessageError) as info:
+            cls.decode(data)
+        assert str(info.value).startswith(cls.__name__)
+        assert "\n" not in str(info.value)
 
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES)
 def test_right_size_random_payload_decodes(cls):
     rng = np.random.default_rng(1)
-    data = CDR_LE_HEADER + rng.bytes(cls.SPEC.size - 4)
+    data = CDR_LE_HEADER + rng.bytes(spec_of(cls).size - 4)
     out = cls.decode(data)
     assert out.encode() == data
     assert struct.unpack_from("<q", data, 4)[0] == out.stamp_ns
@@ -271,7 +289,7 @@ def test_topic_table():
     k = keys("lab1")
     assert k.m2s_sent == "teleop/lab1/m2s/sent"
     assert k.relay_s2m == "teleop/lab1/relay/s2m"
-    assert set(vars(k).values()) == set(table)
+    assert set(dataclasses.asdict(k).values()) == set(table)
 
 
 @pytest.mark.parametrize("pair", ["lab1", "a", "pair-2_x.y", "ünï", "with space"])
@@ -291,12 +309,13 @@ def test_invalid_pairs(pair):
 
 def test_foxglove_style_cdr_decoder_agrees():
     """mcap_ros2 (the ROS 2 CDR decoder of the mcap project) reads our bytes and schema."""
-    mcap_ros2_decoder = pytest.importorskip("mcap_ros2._dynamic")
+    from mcap_ros2._dynamic import generate_dynamic
+
     for cls in MESSAGE_TYPES:
         msg = random_message(cls, np.random.default_rng(3))
-        decoders = mcap_ros2_decoder.generate_dynamic(cls.SPEC.schema_name, cls.SPEC.schema_text)
-        out = decoders[cls.SPEC.schema_name](msg.encode())
-        for name, ros2 in cls.SPEC.fields:
+        spec = spec_of(cls)
+        out = generate_dynamic(spec.schema_name, spec.schema_text)[spec.schema_name](msg.encode())
+        for name, ros2 in spec_of(cls).fields:
             got = getattr(out, name)
             want = getattr(msg, name)
             assert (tuple(got) if ros2 == "float64[2]" else got) == want, name

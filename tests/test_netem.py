@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -13,11 +14,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.channel import parse_delay_spec
+from common.channel.spec import parse_delay_spec
 from common.errors import UserError
-from common.logread import decode_record, iter_records, read_metadata
 from netem.probe import Receiver, client_session, free_port, paced_publish, relay
 from netem.relay import ACK_KEY, ADMIN_KEY, Relay, main, validate_endpoint
+from plumbing.logread import decode_record, iter_records, read_metadata
 
 
 def endpoint() -> str:
@@ -337,7 +338,7 @@ def test_relay_survives_slow_consumer():
 def test_bad_input_exit_2_one_line(argv, fragment, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ")
+    assert re.match(r"teleop-[a-z]+( set)?: error: ", err), err
     assert err.count("\n") == 1
     assert fragment in err
 
@@ -348,8 +349,8 @@ def test_bad_flag_via_console_script():
     out = subprocess.run([*cmd, "--listen", "bogus"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == [
-        "error: bad endpoint 'bogus': expected tcp/HOST:PORT, udp/HOST:PORT, tls/HOST:PORT "
-        "or quic/HOST:PORT"
+        "teleop-netem: error: bad endpoint 'bogus': expected tcp/HOST:PORT, udp/HOST:PORT, "
+        "tls/HOST:PORT or quic/HOST:PORT"
     ]
 
 
@@ -447,7 +448,7 @@ def test_release_thread_does_not_busy_wait():
 
 
 def _stream():
-    from common.channel import ChannelProfile, ChannelRngs
+    from common.channel.models import ChannelProfile, ChannelRngs
     from netem.relay import Stream
 
     return Stream("p", "m2s", "k", ChannelRngs.from_seed(0, "m2s"), ChannelProfile())

@@ -26,11 +26,11 @@ from pathlib import Path
 
 import pytest
 
-from common.channel import parse_profile_argument
 from common.config import resolve
-from common.metrics import tracking_metrics
 from common.sim import run as sim_run
-from master_station.demo import summarize
+from common.summary import summarize
+from plumbing.files import load_profiles
+from tools.demo import summarize as demo_summary
 
 PORT = 7447
 RELAY_M, MASTER = "10.231.0.1", "10.231.0.2"  # master link, /30
@@ -224,7 +224,7 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
 
     assert {MASTER, SLAVE} <= peers, f"relay peers {peers}"
     config = resolve(None, SETS)
-    summary = summarize(tmp_path, "default", config.run.dt_s, wall_s)
+    summary, _ = demo_summary(tmp_path, "default", wall_s)
     acct = summary["messages"]
     n_cmd = acct["m2s"]["sent"]
     grew = {dev: (after[dev][0] - before[dev][0], after[dev][1] - before[dev][1]) for dev in after}
@@ -242,18 +242,8 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
     assert acct["lost_total"] == 0, acct
     assert acct["m2s"]["received"] > 0.9 * n_cmd
 
-    m2s, s2m = parse_profile_argument("gaussian:0.5,0.025")
-    log = sim_run(config, m2s, s2m).log
-    sim = tracking_metrics(
-        dt_s=log.dt_s,
-        q_m=log.q_m,
-        x_m=log.x_m,
-        p_est=log.p_est,
-        q_s=log.q_s,
-        x_s=log.x_s,
-        tau_s=log.tau_s,
-        cmd_seq=log.cmd_seq,
-    )
+    m2s, s2m = load_profiles("gaussian:0.5,0.025")
+    sim = summarize(sim_run(config, m2s, s2m))
     assert summary["stable"]
     assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]
     assert summary["final_error_rad"] < 1e-3

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.channel import parse_profile_argument
 from common.config import resolve
-from common.metrics import tracking_metrics
-from common.plots import plot_compare, plot_paths_grid, plot_run, run_title
 from common.sim import SimResult, run
+from common.summary import summarize
+from plumbing.files import load_profiles
+from tools.plots import plot_compare, plot_paths_grid, plot_run, run_title
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SHORT = ["reference.draw_s=1", "reference.hold_s=0.5"]
@@ -20,7 +20,7 @@ SHORT = ["reference.draw_s=1", "reference.hold_s=0.5"]
 
 def _run(method: str, overrides: list[str], spec: str = "gaussian:0.5,0.025") -> SimResult:
     cfg = resolve(None, overrides, method=method)
-    m2s, s2m = parse_profile_argument(spec)
+    m2s, s2m = load_profiles(spec)
     return run(cfg, m2s, s2m)
 
 
@@ -46,19 +46,11 @@ def _assert_pngs(paths: list[Path]) -> None:
 
 
 def _row(result: SimResult) -> dict[str, object]:
-    log = result.log
-    row = tracking_metrics(
-        dt_s=log.dt_s,
-        q_m=log.q_m,
-        x_m=log.x_m,
-        p_est=log.p_est,
-        q_s=log.q_s,
-        x_s=log.x_s,
-        tau_s=log.tau_s,
-        cmd_seq=log.cmd_seq,
-        finished=not log.diverged,
-    )
-    return {"robot": result.config.run.robot, "method": result.config.run.method, **row}
+    return {
+        "robot": result.config.run.robot,
+        "method": result.config.run.method,
+        **summarize(result),
+    }
 
 
 def test_plot_run_writes_four_pngs(smo_run: SimResult, tmp_path: Path) -> None:
@@ -80,14 +72,11 @@ def test_plot_run_diverged(diverged_pd_run: SimResult, tmp_path: Path) -> None:
 def test_plot_run_without_applied_commands(smo_run: SimResult, tmp_path: Path) -> None:
     # Slave never applied a command, every message lost, NaN tail.
     log = smo_run.log
-    q_s = log.q_s.copy()
+    q_s = log.slave.q_rad.copy()
     q_s[len(q_s) // 2 :] = np.nan
+    slave = log.slave._replace(cmd_seq=np.full_like(log.slave.cmd_seq, -1), q_rad=q_s)
     odd = smo_run._replace(
-        log=log._replace(
-            cmd_seq=np.full_like(log.cmd_seq, -1),
-            m2s_delay_ns=np.full_like(log.m2s_delay_ns, -1),
-            q_s=q_s,
-        )
+        log=log._replace(slave=slave, m2s_delay_ns=np.full_like(log.m2s_delay_ns, -1))
     )
     _assert_pngs(plot_run(odd, tmp_path))
 

@@ -14,14 +14,14 @@ import pytest
 from mcap.reader import make_reader
 
 from common.errors import UserError
-from common.logread import decode_record, iter_records, read_metadata
-from common.messages import MESSAGE_TYPES, Command, topics
-from common.recorder import (
+from common.messages import MESSAGE_TYPES, Command, spec_of, topics
+from plumbing.logread import decode_record, iter_records, read_metadata
+from plumbing.realtime import install_shutdown_signals
+from plumbing.recorder import (
     LOG_TOPIC,
     Recorder,
     RecorderError,
     ThreadedRecorder,
-    install_shutdown_signals,
 )
 
 GOLDEN_COMMAND = Command(
@@ -39,7 +39,7 @@ GOLDEN_COMMAND = Command(
 
 def random_message(cls, rng):
     values = {}
-    for name, ros2 in cls.SPEC.fields:
+    for name, ros2 in spec_of(cls).fields:
         if ros2 == "int64":
             values[name] = int(rng.integers(-(2**63), 2**63 - 1, endpoint=True))
         elif ros2 == "uint64":
@@ -101,7 +101,7 @@ def test_round_trip_through_real_file(tmp_path, recorder_cls):
         want = [e for e in expected if e[0] == topic]
         have = by_topic[topic]
         assert len(have) == len(want)
-        assert {r.schema_name for r in have} == {cls.SPEC.schema_name}
+        assert {r.schema_name for r in have} == {spec_of(cls).schema_name}
         pairs = zip(sorted(have, key=lambda r: r.log_time_ns), want, strict=True)
         for r, (_, t, tp, msg) in pairs:
             assert (r.log_time_ns, r.publish_time_ns) == (t, tp)
@@ -330,7 +330,8 @@ WRITER = textwrap.dedent(
     """
     import sys, threading, time
     from common.messages import Command
-    from common.recorder import ThreadedRecorder, install_shutdown_signals
+    from plumbing.realtime import install_shutdown_signals
+    from plumbing.recorder import ThreadedRecorder
 
     DATA = Command(-2, 7, 2, (1.0, -2.0), (0.5, 0.0), (0.25, -0.0), (100.0, 2.0), (1.5, 0.0), 1)
     path, mode = sys.argv[1], sys.argv[2]

@@ -12,10 +12,10 @@ import time
 import numpy as np
 import pytest
 
-from common.cli import sim_main
-from common.logread import decode_record, iter_records
-from common.messages import keys
-from common.replay_cli import main
+from common.messages import keys, spec_of
+from plumbing.logread import decode_record, iter_records
+from tools.replay.cli import main
+from tools.sim import main as sim_main
 
 SIM_ONLY_WALL = {"wall_s", "realtime_factor", "hot_path"}  # how the simulator ran: not logged
 
@@ -41,7 +41,7 @@ def lossy_log(tmp_path_factory):
 WRITER = textwrap.dedent(
     """
     import sys, time
-    from common.recorder import ThreadedRecorder
+    from plumbing.recorder import ThreadedRecorder
     from common.messages import MasterState, keys
     k = keys("default")
     rec = ThreadedRecorder(sys.argv[1], metadata={"station": {"role": "master"}},
@@ -239,10 +239,11 @@ def test_recorded_trace_csv_feeds_teleop_sim(sim_log, tmp_path):
 def test_bad_arguments_exit_2(sim_log, tmp_path, capsys):
     argv = ["resim", str(sim_log / "sim.mcap"), "--method", "nope", "--out", str(tmp_path)]
     assert main(argv) == 2
-    with pytest.raises(SystemExit) as e:
-        main(["play", str(sim_log / "sim.mcap"), "--rate", "0"])
-    assert e.value.code == 2
+    assert main(["play", str(sim_log / "sim.mcap"), "--rate", "0"]) == 2
     assert main(["recover", str(sim_log / "sim.mcap"), "-o", str(sim_log / "sim.mcap")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 3
+    assert all(line.startswith("teleop-replay: error: ") for line in lines)
 
 
 def test_recover_torn_chunk(killed_log, tmp_path):
@@ -279,6 +280,6 @@ def test_foxglove_layout_paths_exist():
             assert m, value
             topic, name = m.group(1), m.group(2)
             assert topic in table, topic
-            assert name in dict(table[topic].SPEC.fields), value
+            assert name in dict(spec_of(table[topic]).fields), value
             seen += 1
     assert seen >= 10

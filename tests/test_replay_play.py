@@ -11,9 +11,9 @@ import time
 import pytest
 
 from common.messages import Command, Feedback, keys
-from common.recorder import Recorder
-from common.replay_cli import main
 from netem.probe import free_port
+from plumbing.recorder import Recorder
+from tools.replay.cli import main
 
 RATE_HZ = 1000  # per topic; two topics = 2 kHz in total
 SECONDS = 3
@@ -159,7 +159,7 @@ def test_resim_networked_run_within_tolerance(tmp_path):
     VM: q_m bitwise equal, p_est <= 2e-5 rad, u <= 5e-6 N m; the test allows 25x that.
     """
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "master_station.demo", "--out", str(out)]
+    argv = [sys.executable, "-m", "tools.demo", "--out", str(out)]
     argv += ["--listen", f"tcp/127.0.0.1:{free_port()}"]
     argv += ["--set", "reference.draw_s=3", "--set", "reference.hold_s=1"]
     r = subprocess.run(argv, capture_output=True, text=True, timeout=120)

@@ -9,8 +9,8 @@ import numpy as np
 import pinocchio as pin  # tests may use Pinocchio directly as an independent oracle
 import pytest
 
-from common.errors import UserError
-from common.robots import (
+from common.errors import ModelError, UserError
+from common.model.robots import (
     Pantograph,
     PantographParams,
     Robot,
@@ -105,13 +105,14 @@ def test_unreachable_targets_raise(kind: str) -> None:
     assert robot.is_reachable(robot.home_x)
 
 
-def test_pantograph_unassemblable_configuration_raises() -> None:
+def test_pantograph_unassemblable_configuration_is_a_model_failure() -> None:
     # Default geometry can always be assembled (a1 + a4 + a5 < a2 + a3): use short distal links.
     robot = Pantograph(PantographParams(a2_m=0.08, a3_m=0.08))
-    with pytest.raises(UserError, match="assembled"):
+    with pytest.raises(ModelError, match="assembled"):
         robot.forward_kinematics(np.array([0.0, math.pi]))  # elbows 0.28 m apart > a2 + a3
-    with pytest.raises(UserError):
+    with pytest.raises(ModelError):
         robot.step(np.array([0.0, math.pi]), np.zeros(2), np.zeros(2), DT_S)
+    assert not issubclass(ModelError, UserError)  # not bad input: its own exit status
 
 
 # ----- inertia ------------------------------------------------------------------------------
@@ -130,7 +131,7 @@ def test_scara_mass_matrix_closed_form() -> None:
     alpha = p.i1_kgm2 + p.i2_kgm2 + p.m1_kg * p.lc1_m**2 + p.m2_kg * (p.l1_m**2 + p.lc2_m**2)
     beta = p.m2_kg * p.l1_m * p.lc2_m
     delta = p.i2_kgm2 + p.m2_kg * p.lc2_m**2
-    # Values printed in control.md §10 for the Pelican arm.
+    # The Pelican arm's values (Kelly, Santibáñez, Loría 2005), docs/method.md section 6.
     assert (alpha, beta, delta) == pytest.approx((0.3353, 0.01218, 0.01267), abs=5e-5)
     for q2 in np.linspace(-math.pi, math.pi, 13):
         c2 = math.cos(q2)
@@ -269,7 +270,7 @@ def test_projection_matches_pinocchio_constraint_dynamics(seed: int) -> None:
 
 
 def test_projection_matches_lagrange_multiplier_kkt() -> None:
-    """Second independent check: KKT system from Pinocchio tip Jacobians (control.md §9 opt. 2)."""
+    """Second independent check: KKT system from Pinocchio tip Jacobians (loop closure)."""
     robot = Pantograph()
     model, data = robot.model, robot.model.createData()
     rng = np.random.default_rng(8)
@@ -512,7 +513,7 @@ def test_models_have_no_gravity() -> None:
 
 @pytest.mark.parametrize("seed", range(5))
 def test_implicit_coulomb_satisfies_kkt(seed: int) -> None:
-    from common.robots import _implicit_coulomb
+    from common.model.robots import _implicit_coulomb
 
     rng = np.random.default_rng(seed)
     for _ in range(200):

@@ -21,22 +21,21 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.logread import iter_records
 from common.messages import keys
-from netem.certs import create_pki
-from netem.certs import main as certs_main
 from netem.probe import free_port
 from netem.relay import main as relay_main
-from netem.relay import zenoh_config
-from netem.security import (
+from plumbing.logread import iter_records
+from plumbing.pki import station_config_path
+from plumbing.security import (
     INSECURE_WARNING,
     access_control,
-    apply_client_security,
     apply_relay_security,
     load_identity,
 )
-from slave_station.runtime import client_config, open_session
+from plumbing.zenoh_io import client_config, open_session, zenoh_config
 from slave_station.station import main as slave_main
+from tools.certs import create_pki
+from tools.certs import main as certs_main
 
 PY = sys.executable
 ENV = {**os.environ, "RUST_LOG": "warn"}
@@ -50,7 +49,7 @@ ANSI = re.compile(r"\x1b\[[0-9;]*m")
 CLIENT = textwrap.dedent(
     """
     import json, sys, time, zenoh
-    from netem.relay import zenoh_config
+    from plumbing.zenoh_io import zenoh_config
     endpoint, ca, cert, key, mode, keyexpr, count, duration = sys.argv[1:9]
     zenoh.init_log_from_env_or("warn")
     conf = zenoh_config("client", connect=endpoint)
@@ -246,7 +245,7 @@ def test_certs_bad_input_one_line_exit_2(argv, needle, tmp_path, capsys):
     assert certs_main(full) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1
-    assert err.startswith("error: ")
+    assert re.match(r"teleop-[a-z]+( set)?: error: ", err), err
     assert needle in err
 
 
@@ -314,8 +313,11 @@ def test_relay_own_session_is_not_subject_to_acl(pki):
             pub.put(b"x")
         assert wait_for(lambda: len(got) == 5, 2)
         # and a master client receives what the relay publishes on s2m/delivered
-        cconf = zenoh_config("client", connect=f"tls/127.0.0.1:{port}")
-        apply_client_security(cconf, load_identity(str(pki), "master"))
+        cconf = zenoh_config(
+            "client",
+            connect=f"tls/127.0.0.1:{port}",
+            path=station_config_path(str(pki), "master"),
+        )
         seen = []
         with zenoh.open(cconf) as master:
             master.declare_subscriber("teleop/p/s2m/delivered", lambda s: seen.append(1))

@@ -5,13 +5,14 @@ import json
 import numpy as np
 import pytest
 
-from common.channel import parse_profile_argument
-from common.cli import compare_main, sim_main
 from common.config import resolve
-from common.logread import iter_records, read_metadata
-from common.setup import device_robot, reference_from_config
 from common.sim import run
-from common.simlog import summarize
+from common.station.build import device_robot, reference_from_config
+from common.summary import summarize
+from plumbing.files import load_config, load_profiles
+from plumbing.logread import iter_records, read_metadata
+from tools.compare import main as compare_main
+from tools.sim import main as sim_main
 
 PAPER = "gaussian:0.5,0.025"
 MISMATCH = [
@@ -25,7 +26,7 @@ MISMATCH = [
 
 def _summary(method, sets=(), robot="pantograph", delay=PAPER, seed=0):
     cfg = resolve(None, list(sets), method=method, robot=robot, seed=seed)
-    m2s, s2m = parse_profile_argument(delay)
+    m2s, s2m = load_profiles(delay)
     return summarize(run(cfg, m2s, s2m))
 
 
@@ -169,7 +170,7 @@ def test_config_file_and_set_reach_parameters(tmp_path):
     f.write_text(
         "[pd]\nomega_n_rad_s = 9.0\n[pantograph]\na5_m = 0.07\n[slave]\npayload_kg = 0.01\n"
     )
-    cfg = resolve(str(f), ["smo.slope_c=30", "slave.coulomb_nm=0.001,0.002"])
+    cfg = load_config(str(f), ["smo.slope_c=30", "slave.coulomb_nm=0.001,0.002"])
     assert cfg.pd.omega_n_rad_s == 9.0
     assert cfg.pantograph.a5_m == 0.07
     assert cfg.slave.payload_kg == 0.01

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.logread import decode_record, iter_records, read_metadata
 from common.messages import FEEDBACK_FLAG_WATCHDOG_HOLD, keys
 from master_station.station import main as master_main
 from netem.probe import free_port
+from plumbing.logread import decode_record, iter_records, read_metadata
 from slave_station.station import main as slave_main
 
 PY = sys.executable
@@ -194,7 +195,7 @@ def test_bad_flags_exit_2_one_line(main, argv, needle, capsys, tmp_path, monkeyp
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
-    assert lines[0].startswith("error: ")
+    assert re.match(r"teleop-[a-z]+: error: ", lines[0]), lines[0]
     assert needle in lines[0]
     assert not (tmp_path / "x.mcap").exists()
 
@@ -211,7 +212,7 @@ def test_console_script_bad_flag():
 
 
 def test_deadline_loop_timing():
-    from slave_station.runtime import DeadlineLoop
+    from plumbing.realtime import DeadlineLoop
 
     loop = DeadlineLoop(1_000_000)
     loop.start()

@@ -1,0 +1,1 @@
+"""The network channel: delay, loss, duplication and ordering models, and their specs."""

@@ -1,0 +1,1 @@
+"""Observers, controllers, the operator's references: the delay-compensating control."""

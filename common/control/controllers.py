@@ -1,0 +1,361 @@
+r"""Delay-compensating controllers behind one interface, selectable by name.
+
+Every method splits into a master part (this module's ``step``) and a generic slave law that
+the command describes, ``tau_s = tau + kp (q_ref - q) + kd (dq_ref - dq)`` (plus the slave
+DOB when the command's DOB flag is set), so the slave station is method-agnostic.
+
+Methods (same DOBs and the same PD gains wherever the methods share them):
+
+``smo``
+    The paper: PD on the SMO prediction, ``u = Kp (q_m - p_e) + Kd (dq_m - w_e)`` (eq. 37).
+``smo-dc``
+    The same with Smith-style drift correction from the measured round trip: the slave echoes
+    the index ``k_cmd`` of the command it was applying when it sampled ``p_d``, and
+    ``x_c = x_e + (x_d - x_e[k_cmd])`` replaces ``x_e`` (``docs/method.md``, section 4).
+``pd``
+    PD on the delayed feedback, no compensation: ``u = Kp (q_m - p_d) + Kd (dq_m - w_d)``.
+``plike``
+    Nuno, Basanez, Ortega (2009), P-like with damping injection; only positions are used:
+    ``tau_m = K (q_s(t - T2) - q_m) - B dq_m``, ``tau_s = K (q_m(t - T1) - q_s) - B dq_s``,
+    stable if ``4 B_m B_s > K_m K_s (T1_max + T2_max)^2`` (checked at construction).
+    Viscous friction is "assumed known and compensated by adding B dq" (paper, section V).
+``cdob``
+    Natori et al. (2004) communication disturbance observer on the master:
+    ``d_net = Q_c [u - P_n^{-1} y_s(t - T2)]``, ``x_hat = x_d + P_n d_net``, PD on ``x_hat``.
+
+Tuning rules (no method is tuned by hand):
+
+* PD (smo, smo-dc, pd, cdob): pole placement on the nominal inertia,
+  ``Kp = J_nom omega_n^2``, ``Kd = 2 zeta omega_n J_nom``.
+* P-like: ``K = Kp`` (same stiffness as the PD) and ``B = margin * K (T1_max + T2_max) / 2``
+  with ``margin = 1.5``, the delay bounds taken from the
+  configured profiles.
+* CDOB: ``g_c = g_DOB / 10`` (below the DOB's cut-off).
+* SMO: ``C = 20 1/s``, ``K = 2 rad/s^2 * J_nom``, boundary layer 0.05 rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import cython
+
+from common.control.smo import (
+    SmoParams,
+    SmoState,
+    smo_init,
+    smo_params,
+    smo_step,
+    zoh_coefficients,
+)
+from common.errors import UserError
+from common.messages import COMMAND_FLAG_SLAVE_DOB as FLAG_SLAVE_DOB
+from common.records import ZERO, Int, Pair
+
+METHODS = ("smo", "smo-dc", "pd", "plike", "cdob")
+
+
+class Gains(NamedTuple):
+    """PD gains per joint."""
+
+    kp: Pair  # [N m/rad]
+    kd: Pair  # [N m s/rad]
+
+
+def pd_gains(J_nom: Pair, omega_n_rad_s: float, zeta: float) -> Gains:
+    """Pole placement on the nominal inertia: Kp = J w^2, Kd = 2 zeta w J."""
+    w = omega_n_rad_s
+    return Gains(
+        kp=(J_nom[0] * w * w, J_nom[1] * w * w),
+        kd=(2.0 * zeta * w * J_nom[0], 2.0 * zeta * w * J_nom[1]),
+    )
+
+
+@cython.dataclasses.dataclass
+class ControlInput:
+    """What the master part sees in one period."""
+
+    k: Int  # master step index, also the command's seq
+    q_m: Pair  # master joint position [rad]
+    dq_m: Pair  # master joint velocity [rad/s]
+    p_d: Pair  # newest delayed slave position [rad]
+    w_d: Pair  # newest delayed slave velocity [rad/s]
+    # seq of the command the slave applied when p_d was sampled (-1: none)
+    fb_cmd_seq: Int
+    fb_seq: Int = -1  # seq of the newest feedback received (-1: none yet)
+
+
+@cython.dataclasses.dataclass
+class ControlOutput:
+    """What the master part decides in one period."""
+
+    tau: Pair  # feed-forward torque for the slave [N m]
+    q_ref: Pair  # slave-side position reference [rad]
+    dq_ref: Pair  # slave-side velocity reference [rad/s]
+    kp: Pair  # slave-side stiffness [N m/rad]
+    kd: Pair  # slave-side damping [N m s/rad]
+    flags: Int  # FLAG_SLAVE_DOB
+    tau_master: Pair  # torque on the master device, besides its DOB [N m]
+    p_est: Pair  # the slave position estimate the law used [rad]
+    w_est: Pair  # the slave velocity estimate the law used [rad/s]
+
+
+@cython.dataclasses.dataclass
+class ControllerState:
+    """Per-method state; unused parts stay None."""
+
+    smo: SmoState | None
+    # the SMO's initial condition was taken from the first measurement
+    aligned: bool
+    # smo-dc: ring of past predictions, index k % len (mutated in place, owned by this state)
+    history: list | None
+    # cdob: low-pass state, network-disturbance model (p, w) and last u
+    cdob: tuple | None
+
+
+@cython.cclass
+class Controller:
+    """A named method with fixed parameters; ``init`` and ``step`` are pure (see history)."""
+
+    method: str
+    J_nom: Pair
+    b_nom: Pair
+    dt_s: float
+    gains: Any
+    smo: SmoParams | None
+    history_len: Int
+    plike_k: Pair
+    plike_b: Pair
+    plike_use_dob: bool
+    cdob_cutoff_rad_s: float
+    cdob_pole: float
+    cdob_zoh: tuple
+
+    def __init__(
+        self,
+        method: str,
+        *,
+        J_nom: Pair,
+        b_nom: Pair,
+        dt_s: float,
+        gains: Gains,
+        smo: SmoParams | None = None,
+        history_len: int = 0,
+        plike_k: Pair = ZERO,
+        plike_b: Pair = ZERO,
+        plike_use_dob: bool = False,
+        cdob_cutoff_rad_s: float = 100.0,
+    ) -> None:
+        if method not in METHODS:
+            raise UserError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
+        self.method = method
+        self.J_nom = J_nom
+        self.b_nom = b_nom
+        self.dt_s = dt_s
+        self.gains = gains
+        self.smo = smo
+        self.history_len = history_len
+        self.plike_k = plike_k
+        self.plike_b = plike_b
+        self.plike_use_dob = plike_use_dob
+        self.cdob_cutoff_rad_s = cdob_cutoff_rad_s
+        self.cdob_pole = math.exp(-cdob_cutoff_rad_s * dt_s)
+        self.cdob_zoh = tuple(zoh_coefficients(J_nom[i], b_nom[i], dt_s) for i in (0, 1))
+
+    @property
+    def uses_master_dob(self) -> bool:
+        """Whether the master device runs its DOB (all but the paper's P-like)."""
+        return self.method != "plike" or self.plike_use_dob
+
+    def describe(self) -> dict[str, Any]:
+        """Parameters as a JSON-able dict (recorded in logs)."""
+        d: dict[str, Any] = {
+            "method": self.method,
+            "J_nom": list(self.J_nom),
+            "b_nom": list(self.b_nom),
+            "kp": list(self.gains.kp),
+            "kd": list(self.gains.kd),
+        }
+        if self.method == "plike":
+            d |= {"plike_k": list(self.plike_k), "plike_b": list(self.plike_b)}
+        if self.method == "cdob":
+            d["cdob_cutoff_rad_s"] = self.cdob_cutoff_rad_s
+        if self.smo is not None:
+            d |= {"smo_c": self.smo.slope_c, "smo_k": list(self.smo.K)}
+        return d
+
+    def init(self, q0: Pair) -> ControllerState:
+        """State at rest, assuming the slave starts where the master does (paper, section V)."""
+        q0 = (float(q0[0]), float(q0[1]))
+        smo_state = smo_init(q0) if self.method in ("smo", "smo-dc") else None
+        history = None
+        if self.method == "smo-dc":
+            history = [(q0[0], q0[1], 0.0, 0.0)] * self.history_len
+        cdob = (ZERO, ZERO, ZERO, ZERO) if self.method == "cdob" else None
+        return ControllerState(smo=smo_state, aligned=False, history=history, cdob=cdob)
+
+    def _align(self, state: ControllerState, p_d: Pair) -> ControllerState:
+        """Take the SMO's unknown initial position from the first measurement.
+
+        The paper assumes equal initial positions of master and slave; shifting the
+        observer (p_hat and the prediction p_e) by the first measured offset removes that
+        assumption without changing the observer's dynamics.
+        """
+        s = state.smo
+        d0, d1 = p_d[0] - s.p_hat[0], p_d[1] - s.p_hat[1]
+        smo_state = SmoState((p_d[0], p_d[1]), s.eta, (s.p_e[0] + d0, s.p_e[1] + d1), s.w_e)
+        history = state.history
+        if history is not None:
+            history[:] = [(h[0] + d0, h[1] + d1, h[2], h[3]) for h in history]
+        return ControllerState(smo_state, True, history, state.cdob)
+
+    @cython.ccall
+    def step(self, state: ControllerState, inp: ControlInput) -> tuple:
+        """One master period: the command for the slave and the master-side torque."""
+        kp, kd = self.gains
+        q_m, dq_m = inp.q_m, inp.dq_m
+        m = self.method
+        if m in ("smo", "smo-dc"):
+            if not state.aligned and inp.fb_seq >= 0:
+                state = self._align(state, inp.p_d)
+            s = state.smo
+            p_est, w_est = s.p_e, s.w_e
+            if m == "smo-dc":
+                hist = state.history
+                n = self.history_len
+                hist[inp.k % n] = (s.p_e[0], s.p_e[1], s.w_e[0], s.w_e[1])
+                j = inp.fb_cmd_seq
+                if j >= 0 and inp.k - j < n:
+                    h = hist[j % n]
+                    p_est = (s.p_e[0] + inp.p_d[0] - h[0], s.p_e[1] + inp.p_d[1] - h[1])
+                    w_est = (s.w_e[0] + inp.w_d[0] - h[2], s.w_e[1] + inp.w_d[1] - h[3])
+            u = (
+                kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
+                kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
+            )
+            new = ControllerState(
+                smo_step(self.smo, s, u, inp.p_d, inp.w_d), state.aligned, state.history, None
+            )
+            return new, ControlOutput(u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est)
+        if m == "pd":
+            u = (
+                kp[0] * (q_m[0] - inp.p_d[0]) + kd[0] * (dq_m[0] - inp.w_d[0]),
+                kp[1] * (q_m[1] - inp.p_d[1]) + kd[1] * (dq_m[1] - inp.w_d[1]),
+            )
+            return state, ControlOutput(
+                u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, inp.p_d, inp.w_d
+            )
+        if m == "plike":
+            K, B, b = self.plike_k, self.plike_b, self.b_nom
+            # Injected damping minus the compensated viscous friction (B_total - b).
+            kd_s = (B[0] - b[0], B[1] - b[1])
+            tau_master = (
+                K[0] * (inp.p_d[0] - q_m[0]) - kd_s[0] * dq_m[0],
+                K[1] * (inp.p_d[1] - q_m[1]) - kd_s[1] * dq_m[1],
+            )
+            flags = FLAG_SLAVE_DOB if self.plike_use_dob else 0
+            return state, ControlOutput(
+                ZERO, q_m, ZERO, K, kd_s, flags, tau_master, inp.p_d, inp.w_d
+            )
+        # cdob
+        zc, pz, wz, u_prev = state.cdob
+        g = self.cdob_cutoff_rad_s
+        a = self.cdob_pole
+        J, b = self.J_nom, self.b_nom
+        zc_new = [0.0, 0.0]
+        d_hat = [0.0, 0.0]
+        for i in (0, 1):
+            zc_new[i] = a * zc[i] + (1.0 - a) * (u_prev[i] + (g * J[i] - b[i]) * inp.w_d[i])
+            d_hat[i] = zc_new[i] - g * J[i] * inp.w_d[i]
+        p_est = (inp.p_d[0] + pz[0], inp.p_d[1] + pz[1])
+        w_est = (inp.w_d[0] + wz[0], inp.w_d[1] + wz[1])
+        u = (
+            kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
+            kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
+        )
+        pz_new = [0.0, 0.0]
+        wz_new = [0.0, 0.0]
+        for i in (0, 1):
+            al, be, ga, de = self.cdob_zoh[i]
+            pz_new[i] = pz[i] + ga * wz[i] + de * d_hat[i]
+            wz_new[i] = al * wz[i] + be * d_hat[i]
+        cd = ((zc_new[0], zc_new[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u)
+        return ControllerState(None, False, None, cd), ControlOutput(
+            u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est
+        )
+
+
+def make_controller(
+    method: str,
+    *,
+    J_nom: Pair,
+    b_nom: Pair,
+    dt_s: float,
+    omega_n_rad_s: float,
+    zeta: float,
+    delay_bound_s: tuple[float, float],
+    smo_slope_c: float = 20.0,
+    smo_k_per_inertia: float = 2.0,
+    smo_boundary_layer: float = 0.05,
+    smo_switching_sign: int = 1,
+    smo_history_s: float = 5.0,
+    plike_damping_margin: float = 1.5,
+    plike_use_dob: bool = False,
+    cdob_cutoff_rad_s: float = 100.0,
+) -> Controller:
+    """Build a controller by name with the tuning rules of this module's docstring.
+
+    Args:
+        method: one of :data:`METHODS`.
+        J_nom: nominal inertia per joint. [kg m^2]
+        b_nom: nominal viscous friction per joint. [N m s/rad]
+        dt_s: loop period. [s]
+        omega_n_rad_s: PD natural frequency. [rad/s]
+        zeta: PD damping ratio. [-]
+        delay_bound_s: upper bounds (T1_max, T2_max) of the one-way delays. [s]
+        smo_slope_c: C of eq. (20). [1/s]
+        smo_k_per_inertia: K / J_nom of eq. (25). [rad/s^2]
+        smo_boundary_layer: phi of sat(sigma/phi). [rad/s]
+        smo_switching_sign: +1 (converges) or -1 (eq. 25 as printed).
+        smo_history_s: prediction history kept for drift correction. [s]
+        plike_damping_margin: B over the stability bound K (T1_max + T2_max) / 2. [-]
+        plike_use_dob: run the DOBs with P-like too.
+        cdob_cutoff_rad_s: CDOB low-pass cut-off. [rad/s]
+
+    Raises:
+        UserError: unknown method, or P-like's damping condition violated.
+    """
+    if method not in METHODS:
+        raise UserError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
+    gains = pd_gains(J_nom, omega_n_rad_s, zeta)
+    smo = None
+    if method in ("smo", "smo-dc"):
+        K = (smo_k_per_inertia * J_nom[0], smo_k_per_inertia * J_nom[1])
+        smo = smo_params(J_nom, b_nom, smo_slope_c, K, smo_boundary_layer, dt_s, smo_switching_sign)
+    plike_k = plike_b = ZERO
+    if method == "plike":
+        t_sum = delay_bound_s[0] + delay_bound_s[1]
+        plike_k = gains.kp
+        plike_b = tuple(plike_damping_margin * k * t_sum / 2.0 for k in plike_k)
+        for i in (0, 1):
+            if not 4.0 * plike_b[i] * plike_b[i] > plike_k[i] * plike_k[i] * t_sum * t_sum:
+                raise UserError(
+                    f"plike damping condition 4 B^2 > K^2 (T1+T2)^2 fails on joint {i + 1} "
+                    f"(B={plike_b[i]:.4g}, K={plike_k[i]:.4g}, T1+T2={t_sum:.3g} s); "
+                    "raise plike.damping_margin above 1"
+                )
+    history_len = max(2, round(smo_history_s / dt_s)) if method == "smo-dc" else 0
+    return Controller(
+        method,
+        J_nom=J_nom,
+        b_nom=b_nom,
+        dt_s=dt_s,
+        gains=gains,
+        smo=smo,
+        history_len=history_len,
+        plike_k=plike_k,
+        plike_b=plike_b,
+        plike_use_dob=plike_use_dob,
+        cdob_cutoff_rad_s=cdob_cutoff_rad_s,
+    )

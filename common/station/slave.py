@@ -1,0 +1,380 @@
+r"""The slave station's period: validate and play out commands, apply the law, report back.
+
+The slave half of the bilateral loop of Dikyar et al. (IECON 2010), Fig. 3. The simulator
+(:mod:`common.sim`) and the networked station (:mod:`slave_station.station`) both call
+:func:`slave_period` once per loop period; only the clock and the transport differ.
+
+One period at local time ``t``, given the commands that arrived since the last one and the
+device's joint state:
+
+1. each arrival is validated on arrival (:func:`check_command`: non-finite, out of range,
+   not newer, a foreign master, too old; rejections counted by reason) before it may touch
+   the playout's timeline; a new master epoch starts a new timeline;
+2. the playout (:class:`common.station.playout.PlayoutBuffer`) releases the command due now,
+   which becomes the applied one (:func:`slave_apply`);
+3. :func:`slave_step`: the generic slave law
+   ``tau_ref = tau + kp (q_ref - q) + kd (dq_ref - dq)`` with the slave DOB (Lemma 1,
+   eq. 10) when the command asks for it, then the torque limit. A watchdog holds the
+   position (PD on the last position, DOB on) when no command was applied for
+   ``watchdog_s``, and resumes when commands come back;
+4. the feedback (joint state, with the echo of the applied command, which lets the master
+   measure round trips without clock sync) and the state to log.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cython
+
+from common.control.controllers import FLAG_SLAVE_DOB, Gains
+from common.control.dob import DobParams, DobState, dob_init, dob_step
+from common.messages import (
+    FEEDBACK_FLAG_TORQUE_LIMITED,
+    FEEDBACK_FLAG_WATCHDOG_HOLD,
+    NO_SEQ,
+    Command,
+    Feedback,
+    SlaveState,
+)
+from common.model.devices import DeviceReading
+from common.records import ZERO, Int, Pair
+from common.station.playout import MALFORMED, PlayoutBuffer, count_reason
+
+# Without a valid command for this many watchdog periods, the transit baseline resets. [-]
+REBASELINE_WATCHDOGS = 10
+# Velocity references beyond this are out of range. [rad/s]
+MAX_COMMAND_SPEED_RAD_S = 100.0
+
+
+def _clip(v: float, limit: float) -> float:
+    return limit if v > limit else (-limit if v < -limit else v)
+
+
+@cython.dataclasses.dataclass
+class SlaveParams:
+    """Constants of the slave station."""
+
+    dob: DobParams
+    hold_gains: Gains  # PD used by the watchdog hold
+    torque_limit_nm: float
+    watchdog_ns: Int
+    max_command_age_ns: Int
+    max_command_torque_nm: float
+    max_command_angle_rad: float
+    period_ns: Int  # loop period [ns]
+    jitter_buffer_ns: Int  # the playout's buffer (PlayoutBuffer) [ns]
+
+
+@cython.dataclasses.dataclass
+class SlaveCoreState:
+    """State of the slave station between periods."""
+
+    k: Int  # next feedback seq
+    epoch: Int  # this slave's run id (tells a restarted slave apart)
+    dob: DobState
+    tau_prev: Pair  # motor torque applied during the last period [N m]
+    cmd: Command | None  # newest applied command
+    cmd_received_ns: Int  # local time it was applied [ns]
+    holding: bool
+    q_hold: Pair  # position held by the watchdog [rad]
+    rejected: Int  # total rejected commands (malformed ones included)
+    reject_reasons: tuple  # (reason, count), first-seen order
+    # Smallest receive-time-minus-stamp seen for the current master epoch (clock offset
+    # plus minimum delay; the hosts' clocks need not agree), None before the first. [ns]
+    transit_min_ns: Int | None
+    playout: PlayoutBuffer  # the command playout (mutable, owned by this state)
+    play_epoch: Int  # master epoch of the playout's timeline (0: none yet)
+
+
+@cython.dataclasses.dataclass
+class SlaveOutput:
+    """Result of :func:`slave_step`."""
+
+    tau: Pair  # motor torque to apply [N m]
+    tau_dis_hat: Pair  # DOB estimate [N m]
+    cmd_seq: Int  # seq of the command applied (-1 when holding)
+    cmd_stamp_ns: Int
+    cmd_epoch: Int
+    flags: Int  # FEEDBACK_FLAG_*
+
+
+@cython.dataclasses.dataclass
+class SlavePeriod:
+    """What one slave period produced."""
+
+    tau: Pair  # motor torque for the device, held over the period [N m]
+    feedback: Feedback  # to send to the master
+    log: SlaveState  # to record
+    new_rejections: tuple  # rejection reasons seen for the first time this period
+
+
+def slave_init(params: SlaveParams, q0: Pair, epoch: int, dq0: Pair = ZERO) -> SlaveCoreState:
+    """Slave state holding ``q0`` until the first valid command."""
+    q0 = (float(q0[0]), float(q0[1]))
+    return SlaveCoreState(
+        k=0,
+        epoch=epoch,
+        dob=dob_init(params.dob, dq0),
+        tau_prev=ZERO,
+        cmd=None,
+        cmd_received_ns=0,
+        holding=True,
+        q_hold=q0,
+        rejected=0,
+        reject_reasons=(),
+        transit_min_ns=None,
+        playout=PlayoutBuffer(params.period_ns, params.jitter_buffer_ns),
+        play_epoch=0,
+    )
+
+
+@cython.ccall
+def check_command(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns: Int) -> str:
+    """Why ``cmd`` must be rejected at local time ``t_ns``, or '' if it is valid.
+
+    Reasons: ``non-finite``, ``out-of-range``, ``not-newer`` (seq not above the newest
+    applied of the same master epoch), ``foreign-epoch`` (another master while the current
+    one is alive), ``too-old`` / ``from-future``: the command's transit time
+    ``t_ns - stamp_ns`` exceeds the smallest one seen from this master by more than
+    ``max_command_age`` (resp. undercuts it by as much). Comparing transit times, not
+    stamps, makes the check independent of the offset between the two hosts' clocks.
+    """
+    v: float  # a C double when compiled
+    # (Not a starred tuple of the fields: Cython 3.3 types its items as the fields' type.)
+    vectors = (cmd.tau_nm, cmd.q_ref_rad, cmd.dq_ref_rad_s, cmd.kp_nm_per_rad, cmd.kd_nms_per_rad)
+    for pair in vectors:
+        for v in pair:
+            if not math.isfinite(v):
+                return "non-finite"
+    tl, al = params.max_command_torque_nm, params.max_command_angle_rad
+    for v in cmd.tau_nm:
+        if abs(v) > tl:
+            return "out-of-range"
+    for v in cmd.q_ref_rad:
+        if abs(v) > al:
+            return "out-of-range"
+    for v in cmd.dq_ref_rad_s:
+        if abs(v) > MAX_COMMAND_SPEED_RAD_S:
+            return "out-of-range"
+    for pair in (cmd.kp_nm_per_rad, cmd.kd_nms_per_rad):
+        for v in pair:
+            if v < 0.0 or v > 1e4:
+                return "out-of-range"
+    current = state.cmd
+    if current is not None:
+        if cmd.epoch == current.epoch:
+            if cmd.seq <= current.seq:
+                return "not-newer"
+        elif not state.holding:
+            return "foreign-epoch"
+    transit_min = state.transit_min_ns
+    if transit_min is not None and (current is None or cmd.epoch == current.epoch):
+        age_ns = (t_ns - cmd.stamp_ns) - transit_min
+        if age_ns > params.max_command_age_ns:
+            return "too-old"
+        if age_ns < -params.max_command_age_ns:
+            return "from-future"
+    return ""
+
+
+def _rejected(state: SlaveCoreState, reason: str) -> SlaveCoreState:
+    s = state
+    return SlaveCoreState(
+        s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_received_ns, s.holding, s.q_hold,
+        s.rejected + 1, count_reason(s.reject_reasons, reason), s.transit_min_ns, s.playout,
+        s.play_epoch,
+    )  # fmt: skip
+
+
+def _with_transit(state: SlaveCoreState, transit_min_ns: Int | None) -> SlaveCoreState:
+    s = state
+    return SlaveCoreState(
+        s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_received_ns, s.holding, s.q_hold,
+        s.rejected, s.reject_reasons, transit_min_ns, s.playout, s.play_epoch,
+    )  # fmt: skip
+
+
+@cython.ccall
+def slave_receive(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns: Int) -> tuple:
+    """Validate an arriving command; count it if rejected (it is not applied yet).
+
+    Args:
+        params: constants.
+        state: current state.
+        cmd: the decoded command.
+        t_ns: local receive time on the clock the command stamps are compared with. [ns]
+
+    Returns:
+        The new state and '' if valid (hand it to the playout, then :func:`slave_apply`),
+        else the rejection reason.
+    """
+    reason = check_command(params, state, cmd, t_ns)
+    if reason:
+        return _rejected(state, reason), reason
+    transit = t_ns - cmd.stamp_ns
+    current = state.cmd
+    if state.transit_min_ns is None or (current is not None and cmd.epoch != current.epoch):
+        return _with_transit(state, transit), ""
+    if transit < state.transit_min_ns:
+        return _with_transit(state, transit), ""
+    return state, ""
+
+
+@cython.ccall
+def slave_apply(state: SlaveCoreState, cmd: Command, t_ns: Int) -> SlaveCoreState:
+    """Make ``cmd`` (released by the playout at ``t_ns``) the applied command.
+
+    Ignored if it is not newer than the applied one of the same epoch.
+    """
+    cur = state.cmd
+    if cur is not None and cmd.epoch == cur.epoch and cmd.seq <= cur.seq:
+        return state
+    s = state
+    return SlaveCoreState(
+        s.k, s.epoch, s.dob, s.tau_prev, cmd, t_ns, s.holding, s.q_hold, s.rejected,
+        s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch,
+    )  # fmt: skip
+
+
+@cython.ccall
+def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, dq: Pair) -> tuple:
+    """The law at local time ``t_ns`` with the measured joint state.
+
+    Returns:
+        The new state (``k`` incremented) and the :class:`SlaveOutput`: the torque with
+        the feedback's echo fields.
+    """
+    dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_prev, dq)
+    cmd = state.cmd
+    since_ns = t_ns - state.cmd_received_ns
+    fresh = cmd is not None and since_ns <= params.watchdog_ns
+    transit_min = state.transit_min_ns
+    if cmd is not None and since_ns > REBASELINE_WATCHDOGS * params.watchdog_ns:
+        # No valid command for a long time (master gone, or a wrong baseline rejecting
+        # everything): the next valid command sets a new transit-time baseline.
+        transit_min = None
+    holding = state.holding
+    q_hold = state.q_hold
+    if fresh and holding:
+        holding = False
+    elif not fresh and not holding:
+        holding = True
+        q_hold = (float(q[0]), float(q[1]))
+    flags = 0
+    if holding:
+        kp, kd = params.hold_gains
+        tau_ref = (
+            kp[0] * (q_hold[0] - q[0]) - kd[0] * dq[0],
+            kp[1] * (q_hold[1] - q[1]) - kd[1] * dq[1],
+        )
+        use_dob = True
+        flags |= FEEDBACK_FLAG_WATCHDOG_HOLD
+        echo = (NO_SEQ, 0, 0)
+    else:
+        tau, qr, dqr = cmd.tau_nm, cmd.q_ref_rad, cmd.dq_ref_rad_s
+        kp, kd = cmd.kp_nm_per_rad, cmd.kd_nms_per_rad
+        tau_ref = (
+            tau[0] + kp[0] * (qr[0] - q[0]) + kd[0] * (dqr[0] - dq[0]),
+            tau[1] + kp[1] * (qr[1] - q[1]) + kd[1] * (dqr[1] - dq[1]),
+        )
+        use_dob = bool(cmd.flags & FLAG_SLAVE_DOB)
+        echo = (cmd.seq, cmd.stamp_ns, cmd.epoch)
+    if use_dob:
+        tau_ref = (tau_ref[0] + tau_hat[0], tau_ref[1] + tau_hat[1])
+    lim = params.torque_limit_nm
+    tau_out = (_clip(tau_ref[0], lim), _clip(tau_ref[1], lim))
+    if tau_out != tau_ref:
+        flags |= FEEDBACK_FLAG_TORQUE_LIMITED
+    s = state
+    new = SlaveCoreState(
+        s.k + 1, s.epoch, dob_state, tau_out, cmd, s.cmd_received_ns, holding, q_hold,
+        s.rejected, s.reject_reasons, transit_min, s.playout, s.play_epoch,
+    )  # fmt: skip
+    return new, SlaveOutput(tau_out, tau_hat, echo[0], echo[1], echo[2], flags)
+
+
+@cython.ccall
+def slave_period(
+    params: SlaveParams,
+    state: SlaveCoreState,
+    t_ns: Int,
+    late_ns: Int,
+    arrivals: list,
+    reading: DeviceReading,
+) -> tuple:
+    """One slave period: everything the station does between two ticks of its clock.
+
+    Args:
+        params: constants.
+        state: state after the last period.
+        t_ns: nominal start of this period on the station's clock. [ns]
+        late_ns: how late the period actually started (0 in the simulator). [ns]
+        arrivals: ``(arrival time [ns], Command or None if it did not decode)`` of every
+            command received since the last period, in arrival order.
+        reading: the device's sensors at the start of the period.
+
+    Returns:
+        The new state and the :class:`SlavePeriod` (torque, feedback, log record).
+    """
+    # Typed locals: C field reads when compiled.
+    cmd: Command
+    out: SlaveOutput
+    playout: PlayoutBuffer
+    n_reasons = len(state.reject_reasons)
+    for t_arr, cmd in arrivals:
+        if cmd is None:
+            state = _rejected(state, MALFORMED)
+            continue
+        # Judged on arrival, before the playout: a stale, non-finite or foreign message
+        # must not move its timeline.
+        state, reason = slave_receive(params, state, cmd, t_arr)
+        if reason:
+            continue
+        playout = state.playout
+        if cmd.epoch != state.play_epoch:  # a (re)started master: new timeline
+            playout.reset()
+            s = state
+            state = SlaveCoreState(
+                s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_received_ns, s.holding,
+                s.q_hold, s.rejected, s.reject_reasons, s.transit_min_ns, playout, cmd.epoch,
+            )  # fmt: skip
+        # On the nominal tick grid: one command per period, no phase jitter.
+        playout.push(cmd.seq, cmd, t_ns)
+    due = state.playout.pop_due(t_ns)
+    if due is not None:
+        state = slave_apply(state, due, t_ns)
+    q, dq = reading.q_rad, reading.dq_rad_s
+    seq = state.k
+    state, out = slave_step(params, state, t_ns, q, dq)
+    stamp_ns = t_ns + late_ns
+    feedback = Feedback(
+        stamp_ns,
+        state.epoch,
+        seq,
+        out.cmd_seq,
+        out.cmd_stamp_ns,
+        out.cmd_epoch,
+        q,
+        dq,
+        out.tau,
+        out.flags,
+    )
+    log = SlaveState(
+        stamp_ns,
+        seq,
+        q,
+        dq,
+        reading.x_m,
+        out.tau,
+        out.tau_dis_hat,
+        out.cmd_seq,
+        stamp_ns - out.cmd_stamp_ns if out.cmd_seq >= 0 else -1,
+        late_ns,
+        out.flags,
+        state.rejected,
+    )
+    new_reasons = ()
+    if len(state.reject_reasons) > n_reasons:
+        new_reasons = tuple([item[0] for item in state.reject_reasons[n_reasons:]])
+    return state, SlavePeriod(out.tau, feedback, log, new_reasons)

@@ -1,0 +1,47 @@
+"""The ``teleop-sim`` summary of a run: tracking metrics, realized delays, the run's identity.
+
+Pure: a :class:`common.sim.SimResult` in, a JSON-able dict out. ``teleop-replay report``
+computes the same tracking metrics from a log (:mod:`common.analysis`) with the same
+function, :func:`common.metrics.tracking_metrics`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from common.channel.spec import format_spec
+from common.metrics import delay_stats, json_safe, tracking_metrics
+from common.sim import SimResult
+
+
+def summarize(result: SimResult) -> dict[str, Any]:
+    """The ``teleop-sim`` summary: tracking metrics, delays, run description."""
+    log = result.log
+    m, s = log.master, log.slave
+    summary = tracking_metrics(
+        dt_s=log.dt_s,
+        q_m=m.q_rad,
+        x_m=m.x_m,
+        p_est=m.p_e_rad,
+        q_s=s.q_rad,
+        x_s=s.x_m,
+        tau_s=s.tau_nm,
+        cmd_seq=s.cmd_seq,
+        finished=not log.diverged,
+    )
+    summary["wall_s"] = result.wall_s
+    cfg = result.config
+    summary.update(
+        robot=cfg.run.robot,
+        method=cfg.run.method,
+        reference=cfg.run.reference,
+        seed=cfg.run.seed,
+        delay_m2s=format_spec(result.profiles[0]),
+        delay_s2m=format_spec(result.profiles[1]),
+        realtime_factor=summary["sim_duration_s"] / result.wall_s if result.wall_s > 0 else None,
+        diverged=log.diverged,
+        m2s_delay=delay_stats(log.m2s_delay_ns),
+        s2m_delay=delay_stats(log.s2m_delay_ns),
+        rejected_commands=log.rejected_commands,
+    )
+    return json_safe(summary)

@@ -1,0 +1,101 @@
+"""Command-line conventions every command shares: one-line errors, exit statuses, numbers.
+
+Standard library only, so that light commands (``teleop-certs``) do not import numpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Callable
+from typing import NoReturn
+
+from common.errors import ModelError, UserError
+
+
+class UserErrorParser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors raise :class:`UserError` (one line, exit 2 in main)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Turn argparse's usage error into a one-line :class:`UserError`."""
+        raise UserError(message)
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def positive_float(text: str) -> float:
+    """Argparse type: a finite number > 0."""
+    v = _number(text)
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    """Argparse type: a finite number >= 0."""
+    v = _number(text)
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
+def nonneg_int(text: str) -> int:
+    """Argparse type: an integer >= 0."""
+    v = _integer(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """Argparse type: an integer > 0."""
+    v = _integer(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+# Exit statuses of every teleop command.
+EXIT_OK = 0
+EXIT_FAILURE = 1  # a runtime failure (a peer never appeared, an I/O error)
+EXIT_USAGE = 2  # bad input: flags, configuration, profiles, files
+EXIT_MODEL = 3  # the simulated model failed (a singular pantograph pose)
+EXIT_INTERRUPTED = 130
+
+
+def guarded(
+    prog: str, body: Callable[[], int], failures: tuple[type[BaseException], ...] = (OSError,)
+) -> int:
+    """Run a command's ``body`` and turn its errors into one line on stderr and a status.
+
+    Bad input (:class:`UserError`) is 2, a model failure (:class:`ModelError`) 3, an
+    interrupt 130, the ``failures`` (I/O errors by default) 1. Anything else is a bug and
+    keeps its traceback.
+    """
+    try:
+        return body()
+    except UserError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModelError as exc:
+        print(f"{prog}: model failure: {exc}", file=sys.stderr)
+        return EXIT_MODEL
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except failures as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE

@@ -1,0 +1,151 @@
+"""``teleop-compare``: the paper's Section V comparison, every method on both robots.
+
+Every (robot, method) pair runs on the same seeded delay trace; ``DIR/compare.csv``,
+``DIR/compare.md`` and the figures are written.
+
+Usage::
+
+    teleop-compare --out DIR [--robots pantograph,scara] [--methods smo,...] [--jobs N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from common.config import METHODS, REFERENCES, ROBOTS
+from common.errors import UserError
+from common.metrics import SUMMARY_KEYS
+from plumbing.cliargs import UserErrorParser, guarded, nonneg_int, positive_int
+from plumbing.files import load_config
+from tools.cli import add_config_arguments, add_delay_arguments, resolve_profiles
+
+PROG = "teleop-compare"
+COLUMNS = ("robot", "method", *SUMMARY_KEYS)
+TABLE_COLUMNS = (
+    "robot",
+    "method",
+    "delay_aligned_rms_rad",
+    "delay_aligned_max_rad",
+    "raw_rms_rad",
+    "final_error_rad",
+    "path_error_rms_m",
+    "prediction_rms_rad",
+    "effort_rms_nm",
+    "stable",
+)
+
+
+def build_parser() -> UserErrorParser:
+    """Parser of ``teleop-compare``."""
+    p = UserErrorParser(
+        prog=PROG,
+        description="The paper's Section V comparison: every method on both robots under "
+        "the same seeded delay trace.",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--robots", default=",".join(ROBOTS), help="comma-separated robots")
+    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated")
+    p.add_argument("--reference", choices=REFERENCES, default="five")
+    add_delay_arguments(p)
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        help="runs in parallel processes (results do not depend on it; default 1)",
+    )
+    add_config_arguments(p)
+    return p
+
+
+def names(text: str, allowed: Sequence[str], what: str) -> list[str]:
+    """A comma-separated list of names, each one of ``allowed``."""
+    out = [t.strip() for t in text.split(",") if t.strip()]
+    for name in out:
+        if name not in allowed:
+            raise UserError(f"unknown {what} '{name}' (choose from {', '.join(allowed)})")
+    if not out:
+        raise UserError(f"no {what} given")
+    return out
+
+
+def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[Any]]:
+    """Run every (robot, method) pair; returns the summary rows and the results."""
+    from common.sim import run  # noqa: PLC0415
+    from common.summary import summarize  # noqa: PLC0415
+
+    robots = names(args.robots, ROBOTS, "robot")
+    methods = names(args.methods, METHODS, "method")
+    m2s, s2m = resolve_profiles(args)
+    configs = [
+        load_config(
+            args.config,
+            args.set,
+            robot=robot,
+            method=method,
+            reference=args.reference,
+            seed=args.seed,
+        )
+        for robot in robots
+        for method in methods
+    ]
+    if args.jobs == 1:
+        results = [run(config, m2s, s2m) for config in configs]
+    else:
+        from concurrent.futures import ProcessPoolExecutor  # noqa: PLC0415
+
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            results = list(pool.map(run, configs, [m2s] * len(configs), [s2m] * len(configs)))
+    return [summarize(result) for result in results], results
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown table of the comparison."""
+    out = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
+    for row in rows:
+        cells = []
+        for c in TABLE_COLUMNS:
+            v = row.get(c)
+            cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``teleop-compare``."""
+
+    def body() -> int:
+        args = build_parser().parse_args(argv)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows, results = compare_rows(args)
+        with (out / "compare.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        (out / "compare.md").write_text(format_table(rows) + "\n")
+        if not args.no_plots:
+            from tools.plots import plot_compare, plot_paths_grid  # noqa: PLC0415
+
+            plot_compare(rows, out)
+            for robot in {r["robot"] for r in rows}:
+                plot_paths_grid(
+                    [res for res in results if res.config.run.robot == robot],
+                    out,
+                    name=f"compare_paths_{robot}.png",
+                )
+        print(f"{PROG}: delay {rows[0]['delay_m2s']} each way, seed {args.seed}")
+        print(format_table(rows))
+        return 0
+
+    return guarded(PROG, body)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,312 @@
+"""``teleop-demo``: relay, slave and master as three processes on loopback, then a summary.
+
+Starts ``teleop-netem``, ``teleop-slave`` and ``teleop-master`` (each in its own session),
+waits for the master to finish its reference, stops the relay and the slave with SIGINT
+(SIGKILL after a timeout), reads the three MCAP logs and writes ``DIR/summary.json``: what
+``teleop-replay report`` computes from them (the ``teleop-sim`` metrics, realized delays,
+relay and loop timing) plus the message accounting per hop, and the report's figures.
+
+Usage::
+
+    teleop-demo --out DIR [--duration-s S] [--delay SPEC] [--method NAME]
+                [--listen tcp/127.0.0.1:7447] [--set k=v ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from common.channel.models import DEFAULT_SPEC
+from common.config import METHODS, REFERENCES
+from common.messages import MessageError, keys, validate_pair
+from common.metrics import json_safe
+from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
+from plumbing.files import load_config, load_profiles
+from plumbing.logread import decode_record, iter_records
+from plumbing.zenoh_io import DEFAULT_LISTEN, validate_endpoint
+from tools.cli import format_summary
+
+NAME = "teleop-demo"
+STOP_TIMEOUT_S = 10.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Parser of ``teleop-demo``."""
+    p = UserErrorParser(prog=NAME, description="Relay, slave and master on loopback, one run.")
+    p.add_argument("--out", required=True, help="run folder (logs, summary.json)")
+    p.add_argument("--duration-s", type=nonneg_float, help="run length [s] (default reference)")
+    p.add_argument("--delay", default=DEFAULT_SPEC, help="profile SPEC or FILE.toml")
+    p.add_argument("--method", choices=METHODS, default="smo")
+    p.add_argument("--reference", choices=REFERENCES, default="five")
+    p.add_argument("--robot", choices=("pantograph", "scara"), default="pantograph")
+    p.add_argument("--listen", default=DEFAULT_LISTEN, help="relay endpoint")
+    p.add_argument("--pair", default="default")
+    p.add_argument("--seed", type=int, default=0, help="relay seed")
+    p.add_argument("--set", action="append", default=[], help="config override for both stations")
+    p.add_argument("--config", help="TOML config for both stations")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=10,
+        help="SCHED_FIFO priority of the station loops and the relay release thread; falls "
+        "back to normal scheduling without CAP_SYS_NICE; 0 = off (default %(default)s)",
+    )
+    p.add_argument("--timeout-s", type=nonneg_float, default=120.0, help="master time limit")
+    return p
+
+
+def _start(cmd: list[str], out: Path, name: str) -> subprocess.Popen:
+    f_out = open(out / f"{name}.stdout", "w")  # noqa: SIM115 (closed with the process)
+    f_err = open(out / f"{name}.stderr", "w")  # noqa: SIM115
+    return subprocess.Popen(cmd, stdout=f_out, stderr=f_err, start_new_session=True)
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = STOP_TIMEOUT_S) -> int:
+    """SIGINT the process group, SIGKILL after ``timeout_s``; returns the exit status."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    return proc.returncode
+
+
+def _ids(path: Path, topic: str) -> dict[tuple[int, int], int]:
+    """(epoch, seq) of every valid message on ``topic`` -> its log time [ns] (first copy).
+
+    Recorded bytes that do not decode (hostile or corrupt payloads, which the relay
+    forwards and the stations record as received) are skipped.
+    """
+    ids: dict[tuple[int, int], int] = {}
+    for r in iter_records(path, [topic]):
+        try:
+            m = decode_record(r.topic, r.data, r.schema_name)
+        except MessageError:
+            continue
+        ids.setdefault((m.epoch, m.seq), r.log_time_ns)
+    return ids
+
+
+def message_accounting(out: Path, pair: str, margin_ns: int = 20_000_000) -> dict[str, Any]:
+    """Messages per hop, from the three logs: what was sent, what arrived, what is missing.
+
+    Hops: master -> relay and relay -> slave (``m2s``), slave -> relay and relay -> master
+    (``s2m``). A release only counts for the downstream hop if it left the relay while the
+    receiver's loop was running (its first to its last period, minus ``margin_ns``), since
+    the demo stops the slave while commands are still held. Messages the profile dropped
+    never leave the relay, so they are not counted as lost.
+
+    Args:
+        out: Run folder with ``master.mcap``, ``slave.mcap``, ``relay.mcap``.
+        pair: Station pair.
+        margin_ns: Guard before a receiver's last period. [ns]
+
+    Returns:
+        ``{"m2s": {...}, "s2m": {...}, "lost_total": n}``; each direction has ``sent``,
+        ``relay_in``, ``lost_to_relay``, ``relay_out``, ``received``, ``lost_from_relay``.
+    """
+    k = keys(pair)
+    relay_path = out / "relay.mcap"
+    master_path, slave_path = out / "master.mcap", out / "slave.mcap"
+    result: dict[str, Any] = {}
+    lost_total = 0
+    for direction, sender, receiver, sent_key, deliv_key, rx_state in (
+        ("m2s", master_path, slave_path, k.m2s_sent, k.m2s_delivered, k.slave_state),
+        ("s2m", slave_path, master_path, k.s2m_sent, k.s2m_delivered, k.master_state),
+    ):
+        sent = _ids(sender, sent_key)
+        relay_in = _ids(relay_path, sent_key)
+        relay_out = _ids(relay_path, deliv_key)
+        received = _ids(receiver, deliv_key)
+        stamps = [r.log_time_ns for r in iter_records(receiver, [rx_state])]
+        lo, hi = (min(stamps), max(stamps) - margin_ns) if stamps else (0, -1)
+        due = {i for i, t in relay_out.items() if lo <= t <= hi}
+        up = len(set(sent) - set(relay_in))
+        down = len(due - set(received))
+        lost_total += up + down
+        result[direction] = {
+            "sent": len(sent),
+            "relay_in": len(relay_in),
+            "lost_to_relay": up,
+            "relay_out": len(relay_out),
+            "relay_out_while_receiving": len(due),
+            "received": len(received),
+            "lost_from_relay": down,
+        }
+    result["lost_total"] = lost_total
+    return result
+
+
+def summarize(out: Path, pair: str, wall_s: float) -> tuple[dict[str, Any], Any]:
+    """The run's summary from the three logs in ``out``, and the report's accumulators.
+
+    ``teleop-replay report``'s summary (tracking metrics, realized delays, relay and loop
+    timing), plus the worst direction's relay lateness, each station's fraction of periods
+    within +-0.5 ms and the message accounting per hop.
+    """
+    from tools.replay.reading import open_logs  # noqa: PLC0415
+    from tools.replay.report import build_summary, collect  # noqa: PLC0415
+
+    logs = open_logs([str(out / f"{name}.mcap") for name in ("master", "slave", "relay")])
+    acc = collect(logs)
+    summary = build_summary(logs, acc)
+    if summary.get("delay_aligned_rms_rad") is None:
+        raise RuntimeError("no master or slave state recorded")
+    summary["wall_s"] = wall_s
+    relay = summary.get("relay", {})
+    for p in ("p50", "p99"):
+        values = [d["lateness"]["percentiles_s"][p] for d in relay.values() if "lateness" in d]
+        summary[f"relay_lateness_{p}_s"] = max(values) if values else None
+    loops = summary.get("loop_timing", {})
+    summary["loop_within_tolerance_fraction"] = {
+        role: loops.get(role, {}).get("within_tolerance_fraction") for role in ("master", "slave")
+    }
+    summary["messages"] = message_accounting(out, pair)
+    summary["lost_messages"] = summary["messages"]["lost_total"]
+    return summary, acc
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the three processes, wait for the master, stop the others, summarize."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    relay_cmd = [
+        py,
+        "-m",
+        "netem.relay",
+        "--listen",
+        args.listen,
+        "--delay",
+        args.delay,
+        "--seed",
+        str(args.seed),
+        "--record",
+        str(out / "relay.mcap"),
+        # BLOCK as the stations: DROP lost a few releases under CPU load (docs/zenoh.md);
+        # both consumers are this demo's own stations, so a stuck one is not a concern here.
+        "--congestion",
+        "block",
+    ]
+    common = ["--connect", args.listen, "--pair", args.pair, "--robot", args.robot]
+    for s in args.set:
+        common += ["--set", s]
+    if args.rt_priority > 0:
+        common += ["--rt-priority", str(args.rt_priority)]
+        relay_cmd += ["--rt-priority", str(args.rt_priority)]
+    if args.config:
+        common += ["--config", args.config]
+    slave_cmd = [py, "-m", "slave_station.station", *common, "--record", str(out / "slave.mcap")]
+    master_cmd = [
+        py,
+        "-m",
+        "master_station.station",
+        *common,
+        "--record",
+        str(out / "master.mcap"),
+        "--method",
+        args.method,
+        "--reference",
+        args.reference,
+        "--delay",
+        args.delay,
+        "--wait-for-slave-s",
+        "30",
+    ]
+    if args.duration_s is not None:
+        master_cmd += ["--duration-s", str(args.duration_s)]
+    procs: dict[str, subprocess.Popen] = {}
+    t0 = time.monotonic()
+    rc = 0
+    try:
+        procs["relay"] = _start(relay_cmd, out, "relay")
+        procs["slave"] = _start(slave_cmd, out, "slave")
+        procs["master"] = _start(master_cmd, out, "master")
+        try:
+            rc_master = procs["master"].wait(timeout=args.timeout_s)
+        except subprocess.TimeoutExpired:
+            print(f"{NAME}: error: master did not finish in {args.timeout_s} s", file=sys.stderr)
+            rc_master = stop_process(procs["master"])
+            rc = EXIT_FAILURE
+        wall_s = time.monotonic() - t0
+        if rc_master != 0:
+            print(f"{NAME}: error: teleop-master exited with {rc_master}", file=sys.stderr)
+            rc = EXIT_FAILURE
+    finally:
+        for name in ("master", "slave", "relay"):
+            if name in procs:
+                stop_process(procs[name])
+    if rc:
+        return rc
+    from tools.plots import plot_log  # noqa: PLC0415
+
+    summary, acc = summarize(out, args.pair, wall_s)
+    summary["method"] = args.method
+    summary["delay"] = args.delay
+    summary = json_safe(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    figures = plot_log(acc, summary, plots)
+    print(format_demo_summary(summary, out, figures))
+    return 0
+
+
+def format_demo_summary(summary: dict[str, Any], out: Path, figures: list[Path]) -> str:
+    """Human-readable lines: tracking (the teleop-sim keys), relay, loops, files."""
+    loops = summary.get("loop_within_tolerance_fraction") or {}
+
+    def pct(v: Any) -> str:
+        return f"{100 * v:.2f} %" if isinstance(v, float) else str(v)
+
+    def us(v: Any) -> str:
+        return f"{1e6 * v:.0f} us" if isinstance(v, float) else str(v)
+
+    lines = [
+        f"{NAME}: {summary.get('method')} under {summary.get('delay')}, logs in {out}",
+        format_summary(summary),
+        f"{'relay_lateness_p50/p99':24s} {us(summary.get('relay_lateness_p50_s'))} / "
+        f"{us(summary.get('relay_lateness_p99_s'))}",
+        f"{'loops within +-0.5 ms':24s} master {pct(loops.get('master'))}, "
+        f"slave {pct(loops.get('slave'))}",
+        f"{'lost_messages':24s} {summary.get('lost_messages')}",
+        f"{'summary':24s} {out / 'summary.json'}",
+    ]
+    if figures:
+        lines.append(f"{'plots':24s} {', '.join(str(p) for p in figures)}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``teleop-demo``.
+
+    Returns:
+        Exit status: 0 ok, 1 a process failed, 2 bad input.
+    """
+
+    def body() -> int:
+        args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+        validate_endpoint(args.listen)
+        validate_pair(args.pair)
+        load_profiles(args.delay)
+        load_config(args.config, args.set)
+        return run(args)
+
+    return guarded(NAME, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""``teleop-replay``: one module per subcommand (info, report, play, resim, recover)."""

@@ -1,0 +1,250 @@
+"""``teleop-replay report``: the ``teleop-sim`` summary and figures, from any teleop logs.
+
+One pass over the merged files (:func:`collect`) feeds the accumulators of
+:mod:`common.analysis`; :func:`build_summary` turns them into ``summary.json``. On a
+``teleop-sim`` log the tracking metrics are bit for bit the simulator's (same arrays, same
+:func:`common.metrics.tracking_metrics`); on a networked run they are the demo's, plus the
+realized delays per direction, relay timing and loop timing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from tqdm import tqdm
+
+from common import analysis as an
+from common.channel.models import delay_upper_bound_s
+from common.channel.spec import format_spec, profile_from_dict
+from common.messages import Command, Feedback, MasterState, MessageError, RelayRecord, SlaveState
+from common.metrics import delay_stats, json_safe
+from common.sim import DIVERGED_RAD
+from common.station.build import device_robot, reference_from_config
+from plumbing.logread import decode_record
+from tools.replay.reading import (
+    NS_PER_S,
+    LogFile,
+    config_of,
+    json_field,
+    merged,
+    pair_of,
+    profiles_of,
+    total_messages,
+)
+
+PROG = "teleop-replay"
+
+
+@dataclass
+class _Plot:
+    """Decimated rows for the figures (at most ``cap``; the stride doubles when full)."""
+
+    cap: int = 20_000
+    stride: int = 1
+    rows: list[tuple] = field(default_factory=list)
+    n: int = 0
+
+    def add(self, row: tuple) -> None:
+        if self.n % self.stride == 0:
+            self.rows.append(row)
+            if len(self.rows) >= self.cap:
+                self.rows = self.rows[::2]
+                self.stride *= 2
+        self.n += 1
+
+
+def collect(
+    logs: Sequence[LogFile], *, exact_limit: int | None = None, progress: bool = False
+) -> dict[str, Any]:
+    """One pass over the merged files: every accumulator the report needs."""
+    config = config_of(logs)
+    dt_s = config.run.dt_s if config is not None else 1e-3
+    collector = an.TrackingCollector(dt_s, exact_limit=exact_limit or an.EXACT_LIMIT)
+    sim = any(lf.role == "sim" for lf in logs)
+    delays = {"m2s": an.DelayAccumulator(), "s2m": an.DelayAccumulator()}
+    relay: dict[str, dict[str, Any]] = {}  # created on the first RelayRecord (8 MB each)
+    period_ns = round(dt_s * NS_PER_S)
+    timing = {"master": an.LoopAccumulator(period_ns), "slave": an.LoopAccumulator(period_ns)}
+    plot_m, plot_s = _Plot(), _Plot()
+    last_slave: Any = None
+    pair = pair_of(logs)
+    bar = tqdm(
+        total=total_messages(logs),
+        disable=not progress,
+        unit="msg",
+        unit_scale=True,
+        file=sys.stderr,
+        desc=PROG,
+    )
+    n = 0
+    undecodable = 0
+    other_topics: dict[str, int] = {}
+    # Which file's records count for the station-level delays of each direction.
+    send_roles = {"m2s": ("master", "sim"), "s2m": ("slave", "sim")}
+    recv_roles = {"m2s": ("slave", "sim"), "s2m": ("master", "sim")}
+    for lf, r in merged(logs):
+        n += 1
+        if n & 0xFFF == 0:
+            bar.update(0x1000)
+        parts = r.topic.split("/")
+        if len(parts) != 4 or parts[0] != "teleop":
+            other_topics[r.topic] = other_topics.get(r.topic, 0) + 1
+            continue
+        if pair is None:
+            pair = parts[1]
+        if parts[1] != pair:
+            other_topics[r.topic] = other_topics.get(r.topic, 0) + 1
+            continue
+        try:
+            msg = decode_record(r.topic, r.data, r.schema_name)
+        except MessageError:
+            undecodable += 1
+            continue
+        kind = (parts[2], parts[3])
+        role = lf.role
+        if isinstance(msg, MasterState):
+            collector.master(msg.seq, msg.stamp_ns, msg.q_rad, msg.x_m, msg.p_e_rad)
+            timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
+            plot_m.add((msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m))
+        elif isinstance(msg, SlaveState):
+            collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_seq)
+            timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
+            plot_s.add((msg.stamp_ns, *msg.q_rad, *msg.x_m))
+            last_slave = msg
+        elif isinstance(msg, RelayRecord):
+            d = "m2s" if msg.direction == 0 else "s2m"
+            if d not in relay:
+                relay[d] = {k: an.DelayAccumulator() for k in ("realized", "drawn", "late")}
+            relay[d]["realized"]._add(msg.stamp_ns - msg.t_in_ns)
+            relay[d]["drawn"]._add(msg.drawn_delay_ns)
+            relay[d]["late"]._add(max(msg.lateness_ns, 0))
+        elif isinstance(msg, Command | Feedback) and kind[0] in delays:
+            d = kind[0]
+            if kind[1] == "sent" and role in send_roles[d]:
+                delays[d].sent(msg.seq, r.log_time_ns)
+            elif kind[1] == "delivered" and role in recv_roles[d]:
+                delays[d].delivered(msg.seq, r.log_time_ns)
+    bar.update(n & 0xFFF)
+    bar.close()
+    return {
+        "config": config,
+        "pair": pair,
+        "collector": collector,
+        "delays": delays,
+        "relay": relay,
+        "timing": timing,
+        "plot_m": plot_m,
+        "plot_s": plot_s,
+        "last_slave": last_slave,
+        "messages": n,
+        "undecodable": undecodable,
+        "other_topics": other_topics,
+        "sim": sim,
+    }
+
+
+def sim_diverged(config: Any, n_slave: int, last: Any, last_master: Any) -> bool:
+    """Whether a simulator log stopped early (``common.sim`` ``DIVERGED_RAD``)."""
+    dur = config.run.duration_s
+    if dur <= 0.0:
+        dur = reference_from_config(config, device_robot(config, "master")).duration_s
+    n = int(round(dur / config.run.dt_s))
+    if n_slave < n:
+        return True
+    if last is None or last_master is None:
+        return False
+    err = abs(last[0] - last_master[0]) + abs(last[1] - last_master[1])
+    return not math.isfinite(err) or err > DIVERGED_RAD
+
+
+def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any]:
+    """``summary.json``: the ``teleop-sim`` keys plus delays, loop timing and read status."""
+    config = acc["config"]
+    collector: an.TrackingCollector = acc["collector"]
+    profiles = profiles_of(logs)
+    finished = True
+    if acc["sim"] and config is not None and not collector.streaming:
+        a = collector.arrays()
+        last_m = a["q_m"][len(a["q_s"]) - 1] if len(a["q_s"]) else None
+        last_s = a["q_s"][-1] if len(a["q_s"]) else None
+        finished = not sim_diverged(config, len(a["q_s"]), last_s, last_m)
+    summary: dict[str, Any] = collector.result(finished)
+    wall = None
+    for lf in logs:
+        w = lf.metadata.get("run", {}).get("wall_s")
+        if w is not None:
+            wall = float(w)
+    summary["wall_s"] = wall  # the simulator's wall clock is not in the log (unless recorded)
+    if config is not None:
+        summary.update(
+            robot=config.run.robot,
+            method=config.run.method,
+            reference=config.run.reference,
+            seed=config.run.seed,
+        )
+    prof_objs = {}
+    for d in ("m2s", "s2m"):
+        if d in profiles:
+            with contextlib.suppress(Exception):
+                prof_objs[d] = profile_from_dict(profiles[d])
+        summary[f"delay_{d}"] = format_spec(prof_objs[d]) if d in prof_objs else None
+    if acc["sim"]:
+        summary["realtime_factor"] = summary["sim_duration_s"] / wall if wall else None
+        summary["diverged"] = not finished
+        n = len(collector.arrays()["q_m"]) if not collector.streaming else None
+        for d in ("m2s", "s2m"):
+            if d in prof_objs and n is not None and config is not None:
+                drawn = an.redraw_delays(
+                    prof_objs[d], config.run.seed, d, n, round(config.run.dt_s * NS_PER_S)
+                )
+                summary[f"{d}_delay"] = delay_stats(drawn)
+        if acc["last_slave"] is not None:
+            summary["rejected_commands"] = int(acc["last_slave"].rejected_total)
+    elif acc["last_slave"] is not None:
+        summary["slave_rejected_total"] = int(acc["last_slave"].rejected_total)
+    realized = {}
+    for d in ("m2s", "s2m"):
+        entry = acc["delays"][d].stats()
+        entry["configured"] = an.profile_moments(profiles.get(d))
+        if d in prof_objs:
+            entry["configured"]["bound_s"] = delay_upper_bound_s(prof_objs[d])
+        realized[d] = entry
+    summary["realized_delay"] = realized
+    relay = {}
+    for d, accs in acc["relay"].items():
+        if accs["realized"].count:
+            relay[d] = {
+                "released": accs["realized"].count,
+                "realized": accs["realized"].stats(),
+                "drawn": accs["drawn"].stats(),
+                "lateness": accs["late"].stats(),
+            }
+    if relay:
+        summary["relay"] = relay
+    summary["loop_timing"] = {role: t.stats() for role, t in acc["timing"].items() if t.n}
+    for lf in logs:
+        t = json_field(lf.metadata, "timing", "json")
+        if t is not None:
+            summary[f"{lf.role}_timing"] = t
+    summary["log"] = {
+        "files": [
+            {
+                "path": lf.path,
+                "role": lf.role,
+                "finalized": bool(lf.status.finalized) if lf.status else None,
+                "truncated": bool(lf.status.truncated) if lf.status else None,
+                "messages": lf.status.messages if lf.status else None,
+            }
+            for lf in logs
+        ],
+        "messages": acc["messages"],
+        "undecodable": acc["undecodable"],
+        "other_topics": acc["other_topics"],
+        "pair": acc["pair"],
+    }
+    return json_safe(summary)
