@@ -77,7 +77,7 @@ def main() -> None:
         if shutil.which("valgrind") is None:
             sys.exit("--instructions needs valgrind")
         n_sim = instructions(sim)
-        n_loop = instructions(sim, "__pyx_pf_*_periods*")
+        n_loop = instructions(sim, "__pyx_pw_*_periods*")  # the loop (pf may be inlined)
         n_pin = instructions(pin_cmd, "*pinocchio*")
         print(
             f"teleop-sim {args.duration_s:g} s: {n_sim:,} instructions "

@@ -42,13 +42,12 @@ from common.errors import ModelError, UserError
 from common.messages import (
     DIRECTION_M2S,
     DIRECTION_S2M,
-    Command,
-    Feedback,
     MasterState,
     RelayRecord,
     SlaveState,
 )
-from common.model.devices import DeviceReading, SimulatedDevice, SimulatedMaster
+from common.model.devices import SimulatedDevice, SimulatedMaster
+from common.records import Int
 from common.station.build import (
     describe_setup,
     device_robot,
@@ -201,27 +200,132 @@ def run(
     )
 
 
-def _released(sink: Sink, role: int, relay_role: int, due: list, line: DelayLine) -> list:
-    """Record released messages as the relay would (delivery, RelayRecord); their arrivals.
+@cython.cclass
+class _Link:
+    """One direction of the simulated network: the relay's draws and delay line.
 
-    With a sink, the delay lines carry ``(message, t_in_ns, drawn_delay_ns, seq, copy)``.
+    With a sink, it records what the relay would (each delivery and its ``RelayRecord``),
+    and the delay line carries ``(message, t_in_ns, drawn_delay_ns, seq, copy)``.
     """
-    direction = DIRECTION_M2S if role == M2S_DELIVERED else DIRECTION_S2M
-    out = []
-    depth = len(line) + len(due)
-    for release_ns, item in due:
-        msg, t_in, drawn, seq, copy = item
-        depth -= 1
-        sink(role, release_ns, msg)
-        sink(
-            relay_role,
-            release_ns,
-            RelayRecord(
-                release_ns, t_in, release_ns, drawn, 0, direction, seq, depth, line.dropped, copy
+
+    profile: Any
+    rngs: Any
+    state: ChannelState
+    line: DelayLine
+    drawn: Any  # drawn delay of message k [ns], -1 if lost
+    _drawn: cython.longlong[::1]
+    delivered: Any  # (release_ns, seq) of every delivery
+    _delivered: cython.longlong[:, ::1]
+    n_delivered: cython.Py_ssize_t
+    sink: Any
+    role: Int  # the sink's role of a delivery
+    relay_role: Int
+    direction: Int  # DIRECTION_M2S or DIRECTION_S2M
+
+    def __init__(
+        self, profile: ChannelProfile, rngs: ChannelRngs, n: int, sink: Sink | None, m2s: bool
+    ) -> None:
+        self.profile = profile
+        self.rngs = rngs
+        self.state = ChannelState()
+        self.line = DelayLine(capacity=1 << 20)
+        self.drawn = np.zeros(n, dtype=np.int64)
+        self._drawn = self.drawn
+        # a message arrives at most twice (once duplicated)
+        self.delivered = np.zeros((2 * n, 2), dtype=np.int64)
+        self._delivered = self.delivered
+        self.n_delivered = 0
+        self.sink = sink
+        self.role = M2S_DELIVERED if m2s else S2M_DELIVERED
+        self.relay_role = RELAY_M2S if m2s else RELAY_S2M
+        self.direction = DIRECTION_M2S if m2s else DIRECTION_S2M
+
+    @cython.ccall
+    def send(self, k: cython.Py_ssize_t, t_ns: Int, msg: Any) -> None:
+        """Message ``k`` enters the channel at ``t_ns``."""
+        res: DrawResult = draw_detailed(self.profile, self.state, t_ns, self.rngs)
+        self.state = res.state
+        self._drawn[k] = -1 if res.lost else res.delay_ns[0]
+        recording = self.sink is not None
+        for i in range(len(res.release_ns)):
+            item = (msg, t_ns, res.delay_ns[i], k, i) if recording else msg
+            self.line.push(res.release_ns[i], item)
+
+    @cython.ccall
+    def deliver(self, t_ns: Int) -> list:
+        """``(release_ns, message)`` of everything released by ``t_ns``, recorded."""
+        due = self.line.pop_due_entries(t_ns)
+        if self.sink is not None:
+            due = self._record(due)
+        for release_ns, msg in due:
+            self._delivered[self.n_delivered, 0] = release_ns
+            self._delivered[self.n_delivered, 1] = msg.seq
+            self.n_delivered += 1
+        return due
+
+    def _record(self, due: list) -> list:
+        out = []
+        depth = len(self.line) + len(due)
+        for release_ns, item in due:
+            msg, t_in, drawn, seq, copy = item
+            depth -= 1
+            self.sink(self.role, release_ns, msg)
+            record = RelayRecord(
+                release_ns, t_in, release_ns, drawn, 0, self.direction, seq, depth,
+                self.line.dropped, copy,
+            )  # fmt: skip
+            self.sink(self.relay_role, release_ns, record)
+            out.append((release_ns, msg))
+        return out
+
+
+@cython.cclass
+class _Columns:
+    """The per-period columns :class:`SimLog` keeps, written through typed views."""
+
+    master: Any  # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m
+    _m: cython.double[:, ::1]
+    slave: Any  # q_rad, x_m, tau_nm, cmd_seq
+    _s: cython.double[:, ::1]
+
+    def __init__(self, n: int) -> None:
+        self.master = np.zeros((n, 12))
+        self._m = self.master
+        self.slave = np.zeros((n, 7))
+        self._s = self.slave
+
+    @cython.ccall
+    def record(self, k: cython.Py_ssize_t, m: MasterState, s: SlaveState) -> None:
+        """Row ``k`` from the period's state messages (their fields, see :class:`Columns`)."""
+        mv = self._m
+        sv = self._s
+        mv[k, 0], mv[k, 1] = m.q_rad
+        mv[k, 2], mv[k, 3] = m.x_m
+        mv[k, 4], mv[k, 5] = m.p_e_rad
+        mv[k, 6], mv[k, 7] = m.u_nm
+        mv[k, 8], mv[k, 9] = m.q_ref_rad
+        mv[k, 10], mv[k, 11] = m.x_ref_m
+        sv[k, 0], sv[k, 1] = s.q_rad
+        sv[k, 2], sv[k, 3] = s.x_m
+        sv[k, 4], sv[k, 5] = s.tau_nm
+        sv[k, 6] = s.cmd_seq
+
+    def columns(self, n: int) -> tuple[Columns, Columns]:
+        """The first ``n`` rows, as named columns."""
+        m, s = self.master[:n], self.slave[:n]
+        no_slave = dict(tau_nm=None, cmd_seq=None)
+        no_master = dict(p_e_rad=None, u_nm=None, q_ref_rad=None, x_ref_m=None)
+        return (
+            Columns(
+                q_rad=m[:, 0:2].copy(), x_m=m[:, 2:4].copy(), p_e_rad=m[:, 4:6].copy(),
+                u_nm=m[:, 6:8].copy(), q_ref_rad=m[:, 8:10].copy(), x_ref_m=m[:, 10:12].copy(),
+                **no_slave,
             ),
-        )
-        out.append((release_ns, msg))
-    return out
+            Columns(
+                q_rad=s[:, 0:2].copy(), x_m=s[:, 2:4].copy(), tau_nm=s[:, 4:6].copy(),
+                cmd_seq=s[:, 6].astype(np.int64), **no_master,
+            ),
+        )  # fmt: skip
 
 
 def _periods(
@@ -249,47 +353,18 @@ def _periods(
         sink: receives every message, or None.
 
     Returns:
-        The columns of every period and message.
+        The columns of every period and message (``dt_s`` is set by :func:`run`).
     """
     err: float
-    m2s, s2m = profiles
-    rng_m2s, rng_s2m = rngs
-    # Typed (extension types when compiled): C field reads in the loop.
-    rm: DeviceReading = master.read()
-    rs: DeviceReading = slave.read()
-    ms: MasterCoreState = master_init(mp, rm.q_rad, SIM_EPOCH)
-    ss: SlaveCoreState = slave_init(sp, rs.q_rad, SIM_EPOCH)
+    # Typed (extension types when compiled): C calls and field reads in the loop.
+    ms: MasterCoreState = master_init(mp, master.read().q_rad, SIM_EPOCH)
+    ss: SlaveCoreState = slave_init(sp, slave.read().q_rad, SIM_EPOCH)
     mo: MasterPeriod
     so: SlavePeriod
-    m_log: MasterState
-    s_log: SlaveState
-    cmd: Command
-    fb: Feedback
-    res: DrawResult
-    ch_m2s: ChannelState = ChannelState()
-    ch_s2m: ChannelState = ChannelState()
-    line_m2s: DelayLine = DelayLine(capacity=1 << 20)
-    line_s2m: DelayLine = DelayLine(capacity=1 << 20)
-
-    # Per-period columns, written through typed views when compiled: no per-period object
-    # outlives its period (messages in flight travel inside the delay lines and playouts).
-    m_rec = np.zeros((n, 12))  # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m
-    s_rec = np.zeros((n, 7))  # q_rad, x_m, tau_nm, cmd_seq
-    m2s_delay = np.zeros(n, dtype=np.int64)
-    s2m_delay = np.zeros(n, dtype=np.int64)
-    mv: cython.double[:, ::1] = m_rec
-    sv: cython.double[:, ::1] = s_rec
-    m2s_delay_view: cython.longlong[::1] = m2s_delay
-    s2m_delay_view: cython.longlong[::1] = s2m_delay
-    # Deliveries (release_ns, seq): a message arrives at most twice (once duplicated).
-    m2s_deliv = np.zeros((2 * n, 2), dtype=np.int64)
-    s2m_deliv = np.zeros((2 * n, 2), dtype=np.int64)
-    m2s_deliv_view: cython.longlong[:, ::1] = m2s_deliv
-    s2m_deliv_view: cython.longlong[:, ::1] = s2m_deliv
-    n_m2s = n_s2m = 0
+    m2s: _Link = _Link(profiles[0], rngs[0], n, sink, True)
+    s2m: _Link = _Link(profiles[1], rngs[1], n, sink, False)
+    cols: _Columns = _Columns(n)
     diverged = False
-    recording = sink is not None
-
     # The loop creates no reference cycles: the collector would only walk the heap.
     gc_was_enabled = gc.isenabled()
     gc.disable()
@@ -297,59 +372,17 @@ def _periods(
         k: cython.Py_ssize_t = 0
         for k in range(n):
             t_ns = k * dt_ns
-            # ---- slave station
-            arrivals = line_m2s.pop_due_entries(t_ns)
-            if recording:
-                arrivals = _released(sink, M2S_DELIVERED, RELAY_M2S, arrivals, line_m2s)
-            for release_ns, cmd in arrivals:
-                m2s_deliv_view[n_m2s, 0] = release_ns
-                m2s_deliv_view[n_m2s, 1] = cmd.seq
-                n_m2s += 1
-            rs = slave.read()
-            ss, so = slave_period(sp, ss, t_ns, 0, arrivals, rs)
-            fb = so.feedback
-            res = draw_detailed(s2m, ch_s2m, t_ns, rng_s2m)
-            ch_s2m = res.state
-            s2m_delay_view[k] = -1 if res.lost else res.delay_ns[0]
-            for i in range(len(res.release_ns)):
-                release_ns = res.release_ns[i]
-                line_s2m.push(release_ns, (fb, t_ns, res.delay_ns[i], k, i) if recording else fb)
-            # ---- master station
-            arrivals = line_s2m.pop_due_entries(t_ns)
-            if recording:
-                arrivals = _released(sink, S2M_DELIVERED, RELAY_S2M, arrivals, line_s2m)
-            for release_ns, fb in arrivals:
-                s2m_deliv_view[n_s2m, 0] = release_ns
-                s2m_deliv_view[n_s2m, 1] = fb.seq
-                n_s2m += 1
-            rm = master.read()
-            ms, mo = master_period(mp, ms, t_ns, 0, arrivals, rm)
-            cmd = mo.command
-            res = draw_detailed(m2s, ch_m2s, t_ns, rng_m2s)
-            ch_m2s = res.state
-            m2s_delay_view[k] = -1 if res.lost else res.delay_ns[0]
-            for i in range(len(res.release_ns)):
-                release_ns = res.release_ns[i]
-                line_m2s.push(release_ns, (cmd, t_ns, res.delay_ns[i], k, i) if recording else cmd)
-            if recording:
+            ss, so = slave_period(sp, ss, t_ns, 0, m2s.deliver(t_ns), slave.read())
+            s2m.send(k, t_ns, so.feedback)
+            ms, mo = master_period(mp, ms, t_ns, 0, s2m.deliver(t_ns), master.read())
+            m2s.send(k, t_ns, mo.command)
+            if sink is not None:
                 sink(S2M_SENT, t_ns, so.feedback)
-                sink(M2S_SENT, t_ns, cmd)
+                sink(M2S_SENT, t_ns, mo.command)
                 sink(MASTER_STATE, t_ns, mo.log)
                 sink(SLAVE_STATE, t_ns, so.log)
-            # ---- columns (names of MasterState and SlaveState fields, see Columns)
-            m_log = mo.log
-            s_log = so.log
-            mv[k, 0], mv[k, 1] = m_log.q_rad
-            mv[k, 2], mv[k, 3] = m_log.x_m
-            mv[k, 4], mv[k, 5] = m_log.p_e_rad
-            mv[k, 6], mv[k, 7] = m_log.u_nm
-            mv[k, 8], mv[k, 9] = m_log.q_ref_rad
-            mv[k, 10], mv[k, 11] = m_log.x_ref_m
-            sv[k, 0], sv[k, 1] = s_log.q_rad
-            sv[k, 2], sv[k, 3] = s_log.x_m
-            sv[k, 4], sv[k, 5] = s_log.tau_nm
-            sv[k, 6] = s_log.cmd_seq
-            # ---- plants, inputs held over the period
+            cols.record(k, mo.log, so.log)
+            # plants, inputs held over the period
             try:
                 master.apply(mo.tau_motor)
                 slave.apply(so.tau)
@@ -364,35 +397,16 @@ def _periods(
         if gc_was_enabled:
             gc.enable()
     n_done = k + 1
-    m = m_rec[:n_done]
-    s = s_rec[:n_done]
+    master_cols, slave_cols = cols.columns(n_done)
     return SimLog(
-        dt_s=0.0,  # set by run()
+        dt_s=0.0,
         n=n_done,
-        master=Columns(
-            q_rad=m[:, 0:2].copy(),
-            x_m=m[:, 2:4].copy(),
-            p_e_rad=m[:, 4:6].copy(),
-            u_nm=m[:, 6:8].copy(),
-            q_ref_rad=m[:, 8:10].copy(),
-            x_ref_m=m[:, 10:12].copy(),
-            tau_nm=None,
-            cmd_seq=None,
-        ),
-        slave=Columns(
-            q_rad=s[:, 0:2].copy(),
-            x_m=s[:, 2:4].copy(),
-            p_e_rad=None,
-            u_nm=None,
-            q_ref_rad=None,
-            x_ref_m=None,
-            tau_nm=s[:, 4:6].copy(),
-            cmd_seq=s[:, 6].astype(np.int64),
-        ),
-        m2s_delivered=m2s_deliv[:n_m2s].copy(),
-        s2m_delivered=s2m_deliv[:n_s2m].copy(),
-        m2s_delay_ns=m2s_delay[:n_done],
-        s2m_delay_ns=s2m_delay[:n_done],
+        master=master_cols,
+        slave=slave_cols,
+        m2s_delivered=m2s.delivered[: m2s.n_delivered].copy(),
+        s2m_delivered=s2m.delivered[: s2m.n_delivered].copy(),
+        m2s_delay_ns=m2s.drawn[:n_done],
+        s2m_delay_ns=s2m.drawn[:n_done],
         rejected_commands=ss.rejected,
         diverged=diverged,
     )

@@ -51,9 +51,9 @@ from plumbing.files import load_config, load_profiles
 from plumbing.station import (
     Channels,
     Station,
-    add_station_arguments,
     load_device,
     random_epoch,
+    station_parser,
 )
 from plumbing.zenoh_io import client_config, wait_for_relay
 
@@ -62,8 +62,7 @@ NAME = "teleop-master"
 
 def build_parser() -> UserErrorParser:
     """Parser of ``teleop-master``."""
-    p = UserErrorParser(prog=NAME, description="Master station (Zenoh client).")
-    add_station_arguments(p)
+    p = station_parser(NAME, "Master station (Zenoh client).")
     p.add_argument("--method", choices=METHODS, help="controller (default: config, smo)")
     p.add_argument("--reference", choices=REFERENCES, help="operator reference (default five)")
     p.add_argument(

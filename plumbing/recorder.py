@@ -142,7 +142,25 @@ def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
     return dict(data)
 
 
-class Recorder:
+class _ClosedOnExit:
+    """``with recorder: ...`` closes it."""
+
+    def close(self) -> None:  # pragma: no cover - every recorder defines it
+        raise NotImplementedError
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class Recorder(_ClosedOnExit):
     """Synchronous, thread-safe MCAP recorder (one lock around the writer).
 
     Use it where a write may take a few µs and, every ``chunk_size`` bytes, a chunk
@@ -366,19 +384,8 @@ class Recorder:
         """Counters so far (no queue: ``queue_high_water`` is 0)."""
         return RecorderStats(self._written, 0, 0, self._flushes, None)
 
-    def __enter__(self) -> Recorder:
-        return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-
-class ThreadedRecorder:
+class ThreadedRecorder(_ClosedOnExit):
     """Recorder whose :meth:`write` only enqueues; a background thread writes and flushes.
 
     For 1 kHz loops: :meth:`write` validates its arguments and appends (≈ 0.3 µs in all) to an
@@ -536,17 +543,6 @@ class ThreadedRecorder:
             flushes=inner.flushes,
             error=None if self._error is None else f"{type(self._error).__name__}: {self._error}",
         )
-
-    def __enter__(self) -> ThreadedRecorder:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- background -----------------------------------------------------------------
 

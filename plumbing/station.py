@@ -33,7 +33,7 @@ import zenoh
 from common.errors import UserError
 from common.model.devices import Device, DeviceReading
 from common.records import Pair
-from plumbing.cliargs import positive_float
+from plumbing.cliargs import UserErrorParser, positive_float
 from plumbing.pki import station_config_path
 from plumbing.realtime import (
     GIL_SWITCH_S,
@@ -57,6 +57,13 @@ DEFAULT_DEVICE = "common.station.build:simulated_device"
 
 #: ``step(t_ns, late_ns, arrivals, reading) -> (torque, message to send, state to log)``.
 PeriodStep = Callable[[int, int, list, DeviceReading], tuple[Pair, Any, Any]]
+
+
+def station_parser(name: str, description: str) -> UserErrorParser:
+    """A station's parser with the flags both stations share."""
+    p = UserErrorParser(prog=name, description=description)
+    add_station_arguments(p)
+    return p
 
 
 def add_station_arguments(p: argparse.ArgumentParser) -> None:

@@ -39,9 +39,9 @@ from plumbing.realtime import Reporter
 from plumbing.station import (
     Channels,
     Station,
-    add_station_arguments,
     load_device,
     random_epoch,
+    station_parser,
 )
 from plumbing.zenoh_io import client_config, wait_for_relay
 
@@ -50,8 +50,7 @@ NAME = "teleop-slave"
 
 def build_parser() -> UserErrorParser:
     """Parser of ``teleop-slave``."""
-    p = UserErrorParser(prog=NAME, description="Slave robot station (Zenoh client).")
-    add_station_arguments(p)
+    p = station_parser(NAME, "Slave robot station (Zenoh client).")
     p.add_argument(
         "--duration-s",
         type=nonneg_float,

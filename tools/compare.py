@@ -26,18 +26,8 @@ from tools.cli import add_config_arguments, add_delay_arguments, resolve_profile
 
 PROG = "teleop-compare"
 COLUMNS = ("robot", "method", *SUMMARY_KEYS)
-TABLE_COLUMNS = (
-    "robot",
-    "method",
-    "delay_aligned_rms_rad",
-    "delay_aligned_max_rad",
-    "raw_rms_rad",
-    "final_error_rad",
-    "path_error_rms_m",
-    "prediction_rms_rad",
-    "effort_rms_nm",
-    "stable",
-)
+# The markdown table: the metrics, not the run's duration and wall time.
+TABLE_COLUMNS = tuple(c for c in COLUMNS if c not in ("sim_duration_s", "wall_s"))
 
 
 def build_parser() -> UserErrorParser:

@@ -43,6 +43,19 @@ HEADER = (
     "# hot path (docs/compiled.md). Edit the .py, never this file.\n"
 )
 _PY_TO_C = {"float": "double", "bool": "bint", "str": "str", "list": "list", "dict": "dict"}
+# Cython's pure-Python names of C types that are spelled differently in a .pxd.
+_CYTHON_NAMES = {
+    "longlong": "long long",
+    "ulonglong": "unsigned long long",
+    "ulong": "unsigned long",
+}
+
+
+def _cython_type(ann: str) -> str:
+    """``cython.longlong[::1]`` -> ``long long[::1]`` and the like."""
+    name = ann.removeprefix("cython.")
+    base, bracket, rest = name.partition("[")
+    return _CYTHON_NAMES.get(base, base) + bracket + rest
 
 
 @dataclass
@@ -170,7 +183,7 @@ class _Types:
         if ctuple is not None:
             return ctuple
         if ann.startswith("cython."):
-            return ann.removeprefix("cython.")
+            return _cython_type(ann)
         if ann in _PY_TO_C:
             return _PY_TO_C[ann]
         if ann in self.classes:
@@ -204,7 +217,7 @@ class _Types:
             return ""
         ann = ann.strip()
         if ann.startswith("cython."):
-            return ann.removeprefix("cython.") + " "
+            return _cython_type(ann) + " "
         if ann == "float":
             return "double "
         if ann in ("list", "tuple", "dict", "str", "bytes"):  # Cython types these itself
