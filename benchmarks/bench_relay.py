@@ -4,10 +4,20 @@ Starts the relay and two station stand-ins (separate processes on loopback): the
 publishes probes on ``teleop/bench/m2s/sent`` and receives ``.../s2m/delivered``, the
 "slave" the reverse. Reports, per direction: relay lateness p50/p99/max (measured inside
 the relay, actual minus scheduled release), realized end-to-end delay mean/sigma versus the
-profile, overhead beyond the drawn delay, loss, and CPU% of every process.
+profile, its spread robustly (IQR / 1.349) and its p99, loss, and CPU% of every process.
+With ``--delay constant:0.05`` the spread and p99 beyond 50 ms are the transport's jitter
+and tail (the figures ``tests/test_netem.py`` no longer bounds).
+
+``--cases`` adds the timing figures of two relay tests, each run ``--repeat`` times with
+the tests' own scenario functions (``tests/test_netem.py``):
+
+* ``profile-change``: how long a profile query took to be acknowledged, when the relay
+  applied it, and how long after the request the first probe with the new delay was sent;
+* ``slow-consumer``: the relay's release lateness while one consumer takes 20 ms a message.
 
     python benchmarks/bench_relay.py [--duration-s 10] [--rate-hz 1000]
         [--delay gaussian:0.5,0.025] [--record /tmp/bench.mcap] [--json out.json]
+        [--cases main,profile-change,slow-consumer] [--repeat 5]
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ import time
 
 import numpy as np
 import zenoh
+from benchlib import figure, repeat, scratch, use_tests
 
 from common.channel.models import delay_moments
 from common.channel.spec import parse_delay_spec
@@ -68,6 +79,10 @@ def station(args: argparse.Namespace) -> int:
                 "delay_mean_s": float(d.mean()) if len(d) else None,
                 "delay_std_s": float(d.std()) if len(d) else None,
                 "delay_p50_s": float(np.median(d)) if len(d) else None,
+                "delay_p99_s": float(np.percentile(d, 99)) if len(d) else None,
+                "delay_iqr_sigma_s": float(np.subtract(*np.percentile(d, [75, 25])) / 1.349)
+                if len(d)
+                else None,
                 "cpu_fraction": cpu,
             }
         ),
@@ -83,13 +98,71 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--delay", default="gaussian:0.5,0.025")
     p.add_argument("--record", help="let the relay record to this MCAP file")
     p.add_argument("--json", help="write the results here")
+    p.add_argument(
+        "--cases",
+        default="main",
+        help="comma-separated: main (the 1 kHz run above), profile-change, slow-consumer",
+    )
+    p.add_argument("--repeat", type=int, default=5, help="runs of each extra case")
     p.add_argument("--station", choices=("master", "slave"), help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
     p.add_argument("--tail-s", type=float, default=1.0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.station:
         return station(args)
+    cases = args.cases.split(",")
+    unknown = set(cases) - {"main", "profile-change", "slow-consumer"}
+    if unknown:
+        p.error(f"unknown case {sorted(unknown)[0]!r}")
+    if "main" in cases:
+        main_case(args)
+    if "profile-change" in cases:
+        profile_change_case(args.repeat)
+    if "slow-consumer" in cases:
+        slow_consumer_case(args.repeat)
+    return 0
 
+
+def profile_change_case(n: int) -> None:
+    """Profile change by query, 50 ms -> 200 ms at 1 kHz (test_netem's scenario)."""
+    use_tests()
+    from test_netem import run_profile_change  # noqa: PLC0415
+
+    def one(i: int) -> dict:
+        with scratch("bench_relay_change_") as d:
+            run = run_profile_change(d / "relay.mcap")
+        new = run["drawn_ns"] == 200_000_000
+        return {
+            "ack_s": (run["t1"] - run["t0"]) * 1e-9,
+            "applied_s": (run["reply"]["t_ns"] - run["t0"]) * 1e-9,
+            "first_new_s": (run["t_send"][new].min() - run["t0"]) * 1e-9,
+        }
+
+    runs = repeat(n, one, "profile-change")
+    print("profile change by query (request -> ...), 1 kHz, 50 ms -> 200 ms:")
+    figure("  acknowledged (reply received)", [r["ack_s"] for r in runs])
+    figure("  applied in the relay", [r["applied_s"] for r in runs])
+    figure("  first probe with the new delay sent", [r["first_new_s"] for r in runs])
+
+
+def slow_consumer_case(n: int) -> None:
+    """Relay lateness with one consumer taking 20 ms a message (test_netem's scenario)."""
+    use_tests()
+    from test_netem import run_slow_consumer  # noqa: PLC0415
+
+    runs = repeat(n, lambda i: run_slow_consumer(), "slow-consumer")
+    stats = [r["status"]["stats"]["m2s"] for r in runs]
+    print("slow consumer (2 pairs at 1 kHz, 50 ms; pair b's consumer 20 ms a message):")
+    for q in ("p50", "p99", "max"):
+        figure(f"  relay lateness {q}", [s[f"lateness_{q}_s"] for s in stats])
+    figure(
+        "  fast pair's realized delay p99",
+        [float(np.percentile(r["fast_delays_s"], 99)) for r in runs],
+    )
+
+
+def main_case(args: argparse.Namespace) -> None:
+    """The 1 kHz-each-way run through the relay with two station stand-ins."""
     mean_s, std_s = delay_moments(parse_delay_spec(args.delay).delay)
     ep = f"tcp/127.0.0.1:{free_port()}"
     relay_args = ["--listen", ep, "--delay", args.delay, "--seed", "1"]
@@ -176,7 +249,9 @@ def main(argv: list[str] | None = None) -> int:
             f"end-to-end mean {res['delay_mean_s'] * 1e3:.2f} ms "
             f"(profile {mean_s * 1e3:.1f}, diff {(res['delay_mean_s'] - mean_s) * 1e3:+.2f}) "
             f"sigma {res['delay_std_s'] * 1e3:.2f} ms "
-            f"(profile {std_s * 1e3:.1f}, {rel_std:+.1f} %) | "
+            f"(profile {std_s * 1e3:.1f}, {rel_std:+.1f} %) "
+            f"IQR sigma {res['delay_iqr_sigma_s'] * 1e3:.3f} ms "
+            f"p99 {res['delay_p99_s'] * 1e3:.2f} ms | "
             f"in-relay mean {rs['delay_mean_s'] * 1e3:.2f} ms "
             f"sigma {rs['delay_std_s'] * 1e3:.2f} ms | "
             f"station CPU {res['cpu_fraction']:.1%}"
@@ -185,7 +260,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
-    return 0
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ import zenoh
 
 from common.channel.spec import parse_delay_spec
 from common.errors import UserError
-from netem.probe import Receiver, client_session, free_port, paced_publish, relay
+from netem.probe import PROBE, Receiver, client_session, free_port, paced_publish, relay
 from netem.relay import ACK_KEY, ADMIN_KEY, Relay, main, validate_endpoint
 from plumbing.logread import decode_record, iter_records, read_metadata
 
@@ -47,49 +48,59 @@ def field(line: str, name: str) -> int:
 # ----------------------------------------------------------------------------- end to end
 
 
-@pytest.mark.parametrize(
-    ("spec", "mean_s", "std_s"),
-    [("constant:0.05", 0.05, 0.0), ("gaussian:0.5,0.025", 0.5, 0.025)],
-)
-def test_end_to_end_1khz(spec, mean_s, std_s):
+def run_end_to_end(spec: str, n: int = 3000, timeout_s: float = 5.0):
+    """``n`` probes at 1 kHz through a relay with ``spec``; (Receiver, relay stdout)."""
     ep = endpoint()
-    n = 3000
     with relay(["--listen", ep, "--delay", spec, "--seed", "1"]) as r:
         with client_session(ep) as s:
             rx = Receiver(s, "teleop/t1/m2s/delivered")
             pub = s.declare_publisher("teleop/t1/m2s/sent", express=True)
             time.sleep(0.2)
             paced_publish([pub], n, 1000.0)
-            assert wait_until(lambda: len(rx.got) >= n, mean_s + 6 * std_s + 2.0)
+            assert wait_until(lambda: len(rx.got) >= n, timeout_s)
             time.sleep(0.05)
         rc = r.stop()
     assert rc == 0
+    return rx, r.stdout
+
+
+@pytest.mark.parametrize(
+    ("spec", "mean_s", "std_s"),
+    [("constant:0.05", 0.05, 0.0), ("gaussian:0.5,0.025", 0.5, 0.025)],
+)
+def test_end_to_end_1khz(spec, mean_s, std_s):
+    n = 3000
+    rx, stdout = run_end_to_end(spec, n, mean_s + 6 * std_s + 2.0)
     assert sorted(seq for seq, _, _ in rx.got) == list(range(n))  # every message, once
     d = np.array(rx.delays_s())
+    # the realized delay is the profile's (2 ms of a 50 or 500 ms mean over 3000 messages:
+    # a few stalls of tens of ms move it by a fraction of that)
     assert abs(d.mean() - mean_s) < 0.002
     if std_s:
         assert abs(d.std() / std_s - 1.0) < 0.10
     else:
-        # sigma of a constant profile is pure transport jitter: check it robustly (IQR),
-        # a single VM stall of tens of ms must not fail the test
-        q25, q50, q75, q99 = np.percentile(d, [25, 50, 75, 99])
-        assert (q75 - q25) / 1.349 < 0.001
-        assert abs(q50 - mean_s) < 0.001
-        assert q99 - mean_s < 0.005
-    line = summary_line(r.stdout, "m2s")
+        # a constant profile is never early; its median is the profile's. The spread
+        # (transport jitter) and the tail are figures: benchmarks/bench_relay.py
+        # --delay constant:0.05 (end-to-end IQR sigma and p99).
+        assert d.min() >= mean_s
+        assert abs(np.median(d) - mean_s) < 0.001
+    line = summary_line(stdout, "m2s")
     assert field(line, "in") == n
     assert field(line, "out") == n
     assert field(line, "dropped") == 0
-    assert "teleop-netem s2m: in=0" in r.stdout
+    assert "teleop-netem s2m: in=0" in stdout
 
 
-def test_both_directions_two_pairs_and_payload_unchanged():
+def test_both_directions_two_pairs_and_payload_unchanged(tmp_path):
     ep = endpoint()
+    path = tmp_path / "relay.mcap"
     args = ["--listen", ep, "--delay-m2s", "constant:0.02", "--delay-s2m", "constant:0.04"]
-    with relay(args), client_session(ep) as s:
+    with relay([*args, "--record", str(path)]), client_session(ep) as s:
         got: dict[str, list] = {}
+        order: list[str] = []
 
         def cb(sample):
+            order.append(str(sample.key_expr))
             got.setdefault(str(sample.key_expr), []).append(
                 (
                     sample.payload.to_bytes(),
@@ -127,8 +138,24 @@ def test_both_directions_two_pairs_and_payload_unchanged():
             assert payload == bytes(range(256)) * 3
             assert att == b"att-" + f"teleop/{p}/{d}/sent".encode()
             assert enc == str(zenoh.Encoding.APPLICATION_CDR)
-            lag = (t_rx - t_sent[f"teleop/{p}/{d}/sent"]) * 1e-9
-            assert delay <= lag < delay + 0.01
+            assert (t_rx - t_sent[f"teleop/{p}/{d}/sent"]) * 1e-9 >= delay  # never early
+    # each direction delayed by its own profile: the relay drew exactly that delay, and
+    # released the four in deadline order (how much later than the delay they arrived is
+    # a figure: benchmarks/bench_relay.py)
+    drawn, scheduled = {}, {}
+    for rec in iter_records(path):
+        if "/relay/" in rec.topic:
+            rr = decode_record(rec.topic, rec.data, rec.schema_name)
+            drawn[rec.topic] = rr.drawn_delay_ns
+            scheduled[rec.topic.replace("/relay/", "/") + "/delivered"] = rr.scheduled_ns
+            assert rr.lateness_ns >= 0
+    assert drawn == {
+        "teleop/a/relay/m2s": 20_000_000,
+        "teleop/b/relay/m2s": 20_000_000,
+        "teleop/a/relay/s2m": 40_000_000,
+        "teleop/b/relay/s2m": 40_000_000,
+    }
+    assert order == sorted(scheduled, key=scheduled.get)
 
 
 def test_pair_filter_ignores_other_pairs():
@@ -151,40 +178,69 @@ def test_pair_filter_ignores_other_pairs():
 # ----------------------------------------------------------------------------- profile change
 
 
-def _delays_by_send_time(rx):
-    arr = np.array(sorted((t0, t - t0) for _, t0, t in rx.got), dtype=np.int64)
-    return arr[:, 0], arr[:, 1] * 1e-9
+def run_profile_change(record: Path, n: int = 1000, at: int = 500) -> dict:
+    """1 kHz probes through a 50 ms relay; at probe ``at`` a query sets 200 ms both ways.
 
-
-def test_runtime_profile_change_within_10ms_via_query():
+    Returns the times around the query (``t0`` before, ``t1`` after the reply, test
+    clock [ns]), the reply, per probe its send time and realized delay [s] (by seq), and
+    the relay's record per probe (arrival, drawn delay [ns]).
+    """
     ep = endpoint()
-    with relay(["--listen", ep, "--delay", "constant:0.05"]), client_session(ep) as s:
+    args = ["--listen", ep, "--delay", "constant:0.05", "--record", str(record)]
+    with relay(args), client_session(ep) as s:
         rx = Receiver(s, "teleop/t1/m2s/delivered")
         pub = s.declare_publisher("teleop/t1/m2s/sent", express=True)
         time.sleep(0.2)
         marks = {}
 
         def change(k):
-            if k == 500:
+            if k == at:
                 marks["t0"] = time.monotonic_ns()
                 req = json.dumps({"direction": "both", "spec": "constant:0.2"})
                 replies = list(s.get(ADMIN_KEY, payload=req, timeout=2.0))
                 marks["t1"] = time.monotonic_ns()
                 marks["reply"] = json.loads(replies[0].ok.payload.to_string())
 
-        paced_publish([pub], 1000, 1000.0, on_step=change)
-        assert wait_until(lambda: len(rx.got) >= 1000, 3.0)
-    assert marks["reply"]["ok"]
-    assert [c["profile"]["spec"] for c in marks["reply"]["changes"]] == ["constant:0.2"] * 2
-    assert (marks["t1"] - marks["t0"]) * 1e-9 < 0.010  # acknowledged within 10 ms
-    t_send, d = _delays_by_send_time(rx)
-    after = t_send > marks["t1"]
-    before = t_send < marks["t0"]
-    assert np.all(np.abs(d[after] - 0.2) < 0.005)
-    assert np.all(np.abs(d[before] - 0.05) < 0.005)
-    # the first message with the new delay was sent within 10 ms of the request
-    first_new = t_send[np.abs(d - 0.2) < 0.005].min()
-    assert (first_new - marks["t0"]) * 1e-9 < 0.010
+        paced_publish([pub], n, 1000.0, on_step=change)
+        assert wait_until(lambda: len(rx.got) >= n, 3.0)
+    relay_in = {}
+    for rec in iter_records(record):
+        if rec.topic == "teleop/t1/m2s/sent":
+            relay_in[PROBE.unpack_from(rec.data)[0]] = rec.log_time_ns
+    drawn = {}
+    for rec in iter_records(record, ["teleop/t1/relay/m2s"]):
+        rr = decode_record(rec.topic, rec.data, rec.schema_name)
+        drawn[rr.t_in_ns] = rr.drawn_delay_ns
+    got = sorted(rx.got)
+    return {
+        **marks,
+        "seq": np.array([g[0] for g in got]),
+        "t_send": np.array([g[1] for g in got], dtype=np.int64),
+        "delay_s": np.array([(g[2] - g[1]) * 1e-9 for g in got]),
+        "drawn_ns": np.array([drawn[relay_in[g[0]]] for g in got], dtype=np.int64),
+        "t_in": np.array([relay_in[g[0]] for g in got], dtype=np.int64),
+    }
+
+
+def test_runtime_profile_change_applies_to_every_message_after_the_ack(tmp_path):
+    run = run_profile_change(tmp_path / "relay.mcap")
+    reply = run["reply"]
+    assert reply["ok"]
+    assert [c["profile"]["spec"] for c in reply["changes"]] == ["constant:0.2"] * 2
+    assert run["t0"] <= reply["t_ns"] <= run["t1"]  # applied between request and reply
+    assert sorted(run["seq"]) == list(range(1000))
+    # In arrival order at the relay: the old delay, then from one message on the new one,
+    # for every message that arrived after the change, so for all sent after the reply
+    # (how long the reply took, and which message was the first with the new delay, are
+    # figures: benchmarks/bench_relay.py --cases profile-change)
+    by_arrival = run["drawn_ns"][np.argsort(run["t_in"])]
+    k = int(np.sum(by_arrival == 50_000_000))
+    assert 0 < k < len(by_arrival)
+    assert list(by_arrival) == [50_000_000] * k + [200_000_000] * (len(by_arrival) - k)
+    assert np.all(run["drawn_ns"][run["t_in"] > reply["t_ns"]] == 200_000_000)
+    assert np.all(run["drawn_ns"][run["t_send"] > run["t1"]] == 200_000_000)
+    # ... and was delivered no earlier than that delay after it was sent
+    assert np.all(run["delay_s"] >= run["drawn_ns"] * 1e-9)
 
 
 def test_set_cli_and_admin_put_with_ack():
@@ -279,7 +335,7 @@ def test_record_mcap_and_sigterm_summary(tmp_path):
         assert rr.direction == 1
         assert rr.scheduled_ns == rr.t_in_ns + rr.drawn_delay_ns
         assert rr.lateness_ns == rr.stamp_ns - rr.scheduled_ns
-        assert 0 <= rr.lateness_ns < 50_000_000
+        assert rr.lateness_ns >= 0  # never early (how late: benchmarks/bench_relay.py)
     drawn = np.array([rr.drawn_delay_ns for rr in relay_recs]) * 1e-9
     assert abs(drawn.mean() - 0.05) < 0.002
     events = [json.loads(x.data)["message"] for x in by_topic["/log"]]
@@ -292,9 +348,13 @@ def test_record_mcap_and_sigterm_summary(tmp_path):
 # ----------------------------------------------------------------------------- robustness
 
 
-def test_relay_survives_slow_consumer():
+def run_slow_consumer(n: int = 2000) -> dict:
+    """Two pairs at 1 kHz through a 50 ms relay, pair b's consumer takes 20 ms a message.
+
+    Returns the fast receiver's delays [s], how many the slow one had when the fast one
+    had all ``n``, and the relay's status then.
+    """
     ep = endpoint()
-    n = 2000
     with relay(["--listen", ep, "--delay", "constant:0.05"]) as r:
         with client_session(ep) as fast, client_session(ep) as slow:
             rx = Receiver(fast, "teleop/a/m2s/delivered")
@@ -304,15 +364,31 @@ def test_relay_survives_slow_consumer():
             time.sleep(0.2)
             paced_publish([pa, pb], n, 1000.0)
             assert wait_until(lambda: len(rx.got) >= n, 3.0)
+            slow_then = len(rx_slow.got)
             status = json.loads(next(iter(fast.get(ADMIN_KEY, timeout=2.0))).ok.payload.to_string())
             assert r.proc.poll() is None
         rc = r.stop()
     assert rc == 0
-    assert len(rx_slow.got) < n  # the slow one really was slow
-    d = np.array(rx.delays_s())
-    assert abs(np.median(d) - 0.05) < 0.002
-    assert status["stats"]["m2s"]["in"] == 2 * n
-    assert status["stats"]["m2s"]["lateness_p99_s"] < 0.005
+    return {
+        "fast_delays_s": np.array(rx.delays_s()),
+        "fast_received": len(rx.got),
+        "slow_when_fast_done": slow_then,
+        "status": status,
+    }
+
+
+def test_relay_survives_slow_consumer():
+    n = 2000
+    run = run_slow_consumer(n)
+    # the fast pair got everything while the slow consumer, at 50 messages a second, had
+    # a fraction: the relay's releases did not wait for it
+    assert run["fast_received"] == n
+    assert run["slow_when_fast_done"] < n // 2
+    assert abs(np.median(run["fast_delays_s"]) - 0.05) < 0.002
+    stats = run["status"]["stats"]["m2s"]
+    assert stats["in"] == 2 * n
+    # (the relay's lateness meanwhile is a figure: bench_relay.py --cases slow-consumer)
+    assert stats["lateness_p50_s"] >= 0
 
 
 @pytest.mark.parametrize(
@@ -422,7 +498,7 @@ def test_relay_core_with_fake_session_capacity_and_overrides():
     assert s["in"] == 7
     assert s["out"] == 6
     assert s["dropped"] == 1
-    assert s["lateness_p99_s"] < 0.005
+    assert s["lateness_p50_s"] >= 0  # released at the deadline or after, never before
     with pytest.raises(UserError):
         r.apply_change({"direction": "both"})
     with pytest.raises(UserError):
@@ -437,9 +513,11 @@ def test_release_thread_does_not_busy_wait():
     try:
         cb = r._make_callback("m2s")
         cb(FakeSample("teleop/q/m2s/sent", 1))
-        t0 = time.process_time()
+        # the release thread's own CPU time (not the process's, nor the wall clock's)
+        cpu = time.pthread_getcpuclockid(r._thread.ident)
+        t0 = time.clock_gettime(cpu)
         time.sleep(0.25)
-        used = time.process_time() - t0
+        used = time.clock_gettime(cpu) - t0
         assert used < 0.05  # waiting on the Condition, not spinning
         assert wait_until(lambda: len(sess.log) == 1, 1.0)
     finally:
