@@ -44,9 +44,9 @@ def figure(name: str, values: Sequence[float], unit: str = "ms", scale: float = 
         print(f"{name}: no value", flush=True)
         return
     med = v[len(v) // 2] if len(v) % 2 else (v[len(v) // 2 - 1] + v[len(v) // 2]) / 2
+    u = f" {unit}" if unit else ""
     print(
-        f"{name}: median {med:.4g} {unit}, min {v[0]:.4g}, max {v[-1]:.4g} ({len(v)} runs)",
-        flush=True,
+        f"{name}: median {med:.4g}{u}, min {v[0]:.4g}, max {v[-1]:.4g} ({len(v)} runs)", flush=True
     )
 
 

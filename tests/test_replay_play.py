@@ -7,11 +7,14 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.messages import Command, Feedback, keys
 from netem.probe import free_port
+from plumbing.logread import iter_records
 from plumbing.recorder import Recorder
 from tools.replay.cli import main
 
@@ -19,9 +22,8 @@ RATE_HZ = 1000  # per topic; two topics = 2 kHz in total
 SECONDS = 3
 
 
-@pytest.fixture(scope="module")
-def log_2khz(tmp_path_factory):
-    path = tmp_path_factory.mktemp("play") / "2khz.mcap"
+def write_2khz_log(path: Path) -> Path:
+    """Commands (``m2s/sent``) and feedback (``s2m/delivered``, 0.5 ms later) at 1 kHz."""
     k = keys("default")
     z = (0.0, 0.0)
     with Recorder(path) as rec:
@@ -34,19 +36,38 @@ def log_2khz(tmp_path_factory):
     return path
 
 
+# first to last record of the log [s]
+SPAN_S = (SECONDS * RATE_HZ - 1) / RATE_HZ + 0.0005
+
+
+@pytest.fixture(scope="module")
+def log_2khz(tmp_path_factory):
+    return write_2khz_log(tmp_path_factory.mktemp("play") / "2khz.mcap")
+
+
 SUBSCRIBER = """
 import json, sys, threading, zenoh
+from common.messages import Command, Feedback, MessageError
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
 conf.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
 conf.insert_json5("scouting/multicast/enabled", "false")
 s = zenoh.open(conf)
 counts = {}
+last = {}  # key -> seq of the last message
+disorder = {}  # key -> messages that arrived after a higher seq (or did not decode)
 lock = threading.Lock()
 def on_sample(sample):
+    k = str(sample.key_expr)
+    try:
+        seq = (Command if "/m2s/" in k else Feedback).decode(sample.payload.to_bytes()).seq
+    except MessageError:
+        seq = -1
     with lock:
-        k = str(sample.key_expr)
         counts[k] = counts.get(k, 0) + 1
+        if seq <= last.get(k, -1):
+            disorder[k] = disorder.get(k, 0) + 1
+        last[k] = max(seq, last.get(k, -1))
 sub = s.declare_subscriber("teleop/**", on_sample)
 print("ready", flush=True)
 for line in sys.stdin:  # "put KEY VALUE" publishes, any other line prints the counts
@@ -55,7 +76,9 @@ for line in sys.stdin:  # "put KEY VALUE" publishes, any other line prints the c
         s.put(key, value)
         continue
     with lock:
-        print(json.dumps(counts), flush=True)
+        print(json.dumps({"counts": counts, "disorder": disorder}), flush=True)
+        if line.strip() == "reset":
+            counts.clear(); last.clear(); disorder.clear()
 sub.undeclare()
 s.close()
 """
@@ -74,8 +97,13 @@ class Subscriber:
         )
         assert self.proc.stdout.readline().strip() == "ready"
 
-    def counts(self) -> dict[str, int]:
-        self.proc.stdin.write("\n")
+    def counts(self, reset: bool = False) -> dict[str, int]:
+        """Messages received per key (since the last reset); ``reset`` starts anew."""
+        return self.received(reset)["counts"]
+
+    def received(self, reset: bool = False) -> dict[str, dict[str, int]]:
+        """``counts`` per key and ``disorder``: per key, messages not newer than the last."""
+        self.proc.stdin.write("reset\n" if reset else "\n")
         self.proc.stdin.flush()
         return json.loads(self.proc.stdout.readline())
 
@@ -99,25 +127,83 @@ def _play(path, endpoint, tmp_path, *extra):
     return json.loads(stats.read_text())
 
 
-def test_play_timing_and_rate(log_2khz, tmp_path):
+def play_twice(log: Path, out: Path, *rates: str) -> list[tuple[dict, dict]]:
+    """Play ``log`` once per rate to one subscriber; (player stats, what arrived) each."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sub = Subscriber(endpoint)
+    runs = []
     try:
-        s1 = _play(log_2khz, endpoint, tmp_path)
-        time.sleep(0.3)
-        got = sub.counts()
-        s2 = _play(log_2khz, endpoint, tmp_path, "--rate", "2")
+        for rate in rates:
+            stats = _play(log, endpoint, out, "--rate", rate)
+            time.sleep(0.3)
+            runs.append((stats, sub.received(reset=True)))
     finally:
         sub.close()
+    return runs
+
+
+def test_play_order_counts_and_rate(log_2khz, tmp_path):
     n = 2 * SECONDS * RATE_HZ
-    assert s1["published"] == n
-    assert s2["published"] == n
-    assert sum(got.values()) == n  # reliable (congestion control block) on loopback
-    assert s1["lateness_p99_s"] <= 1e-3, s1
-    assert s2["lateness_p99_s"] <= 1e-3, s2
-    span1 = s1["wall_s"]
-    span2 = s2["wall_s"]
-    assert 0.45 < span2 / span1 < 0.55, (span1, span2)
+    for (stats, got), rate in zip(play_twice(log_2khz, tmp_path, "1", "2"), (1, 2), strict=True):
+        assert stats["published"] == n
+        # reliable (congestion control block) on loopback, each key in recorded order
+        assert sum(got["counts"].values()) == n, got
+        assert got["counts"] == {
+            keys("default").m2s_sent: n // 2,
+            keys("default").s2m_delivered: n // 2,
+        }
+        assert got["disorder"] == {}, got
+        # never ahead of the recording: the span of the log, scaled by the rate, at least
+        # (how close it comes, and the lateness, are figures: benchmarks/bench_replay_play.py)
+        assert stats["wall_s"] >= SPAN_S / rate
+
+
+class VirtualTime:
+    """A clock that sleeping advances: the player's timing without the host's."""
+
+    def __init__(self) -> None:
+        self.now = 0
+
+    def clock(self) -> int:
+        self.now += 10_000  # each read costs 10 us: the player's spin ends
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += round(seconds * 1e9)
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.0, 0.5])
+def test_player_publishes_in_recorded_order_at_scaled_spacing(log_2khz, rate, monkeypatch):
+    from tools.replay import play
+    from tools.replay.reading import open_logs
+
+    vt = VirtualTime()
+    real_sleep = time.sleep
+
+    def sleep(seconds: float) -> None:  # the read-ahead fill waits for real
+        vt.sleep(seconds)
+        real_sleep(min(seconds, 0.001))
+
+    monkeypatch.setattr(play.time, "sleep", sleep)
+    out: list[tuple[int, str, bytes]] = []
+    player = play.Player(
+        open_logs([str(log_2khz)]),
+        lambda topic, data: out.append((vt.now, topic, data)),
+        rate=rate,
+        clock=vt.clock,
+    )
+    stats = player.run()
+    monkeypatch.undo()
+    recorded = [(r.log_time_ns, r.topic, bytes(r.data)) for r in iter_records(log_2khz)]
+    recorded.sort(key=lambda r: r[0])
+    assert stats["published"] == len(recorded) == 2 * SECONDS * RATE_HZ
+    # every record, in the recorded order, unchanged
+    assert [(t, bytes(d)) for _, t, d in out] == [(t, d) for _, t, d in recorded]
+    # at the recorded spacing divided by the rate (to the virtual clock's 10 us reads)
+    t_pub = np.array([t for t, _, _ in out]) - out[0][0]
+    t_log = np.array([t for t, _, _ in recorded]) - recorded[0][0]
+    assert np.all(np.abs(t_pub - t_log / rate) <= 20_000)
+    assert stats["lateness_max_s"] <= 20e-6
 
 
 def test_play_filters_remap_and_duration(log_2khz, tmp_path):
@@ -179,20 +265,56 @@ def test_resim_networked_run_within_tolerance(tmp_path):
         assert rep[key] == demo[key], key
 
 
-def test_play_start_paused_resumed_by_zenoh_key(log_2khz, tmp_path):
+class WatchedEvent(threading.Event):
+    """An Event that tells when someone first waits on it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.waited = threading.Event()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.waited.set()
+        return super().wait(timeout)
+
+
+def test_play_start_paused_resumed_by_zenoh_key(log_2khz, tmp_path, monkeypatch):
+    from tools.replay import play
+
+    players: list[play.Player] = []
+
+    class Watched(play.Player):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.unpaused = WatchedEvent()  # started paused: not set
+            players.append(self)
+
+    monkeypatch.setattr(play, "Player", Watched)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sub = Subscriber(endpoint)
+    seen: dict[str, object] = {}
 
-    def resume_later() -> None:
-        time.sleep(2.5)  # 1 s --wait-s, then 1.5 s paused
+    def resume_when_paused() -> None:
+        t_end = time.monotonic() + 60
+        while not players and time.monotonic() < t_end:
+            time.sleep(0.01)
+        # the player holds its first record, waiting for the resume
+        seen["paused"] = bool(players) and players[0].unpaused.waited.wait(60)
+        time.sleep(0.3)
+        seen["before_resume"] = sub.counts()
         sub.put("teleop/replay/control", "resume")
 
-    threading.Thread(target=resume_later, daemon=True).start()
+    resumer = threading.Thread(target=resume_when_paused, daemon=True)
+    resumer.start()
     try:
         s = _play(log_2khz, endpoint, tmp_path, "--start-paused", "--duration", "0.5")
+        resumer.join(timeout=10)
+        time.sleep(0.3)
+        after = sub.counts()
     finally:
         sub.close()
+    assert seen["paused"]
+    assert seen["before_resume"] == {}  # nothing published while paused
     assert s["published"] == 1001
-    # paused until the resume arrived (the player's own start-up takes part of the 2.5 s)
-    assert s["paused_s"] > 0.3
-    assert s["lateness_p99_s"] <= 1e-3
+    after.pop("teleop/replay/control")  # the subscriber's own put
+    assert sum(after.values()) == 1001  # all of it after the resume
+    assert s["paused_s"] > 0
