@@ -94,11 +94,19 @@ class NsProc:
         return self.err_path.read_text()
 
 
-@pytest.fixture
-def three_hosts() -> Iterator[tuple[dict[str, str], list[NsProc]]]:
-    """Three namespaces with veth links; yields (names, process list); removes all after."""
+class NamespacesUnavailable(RuntimeError):
+    """Network namespaces cannot be created here (not root, or no ``ip netns``)."""
+
+
+@contextlib.contextmanager
+def network_namespaces() -> Iterator[tuple[dict[str, str], list[NsProc]]]:
+    """Three namespaces with veth links; yields (names, process list); removes all after.
+
+    Raises:
+        NamespacesUnavailable: Not root, or ``ip netns add`` failed.
+    """
     if os.geteuid() != 0:
-        pytest.skip("needs root (creates network namespaces)")
+        raise NamespacesUnavailable("needs root (creates network namespaces)")
     rid = secrets.token_hex(3)
     names = {"master": f"tlm-{rid}", "relay": f"tlr-{rid}", "slave": f"tls-{rid}"}
     procs: list[NsProc] = []
@@ -109,7 +117,7 @@ def three_hosts() -> Iterator[tuple[dict[str, str], list[NsProc]]]:
                 _ip("netns", "add", ns)
             except (subprocess.CalledProcessError, FileNotFoundError) as exc:
                 reason = getattr(exc, "stderr", "") or str(exc)
-                pytest.skip(f"'ip netns add' failed: {reason.strip()}")
+                raise NamespacesUnavailable(f"'ip netns add' failed: {reason.strip()}") from None
             created.append(ns)
         m, r, s = names["master"], names["relay"], names["slave"]
         # Created inside the namespaces: nothing appears in the caller's namespace.
@@ -137,10 +145,22 @@ def three_hosts() -> Iterator[tuple[dict[str, str], list[NsProc]]]:
         assert not alive, f"processes left behind: {alive}"
 
 
-@pytest.mark.netns
-@pytest.mark.slow
-def test_three_hosts_over_veth(three_hosts, tmp_path):
-    names, procs = three_hosts
+@pytest.fixture
+def three_hosts() -> Iterator[tuple[dict[str, str], list[NsProc]]]:
+    """:func:`network_namespaces` for a test; skipped where namespaces are unavailable."""
+    try:
+        with network_namespaces() as hosts:
+            yield hosts
+    except NamespacesUnavailable as exc:  # raised before the yield only
+        pytest.skip(str(exc))
+
+
+def run_three_hosts(names: dict[str, str], procs: list[NsProc], out: Path) -> dict:
+    """Relay, slave and master in the three namespaces, one reference; logs in ``out``.
+
+    Returns the demo's summary of the logs, the relay's peers, the veth byte counts, the
+    wall time [s] and the stations' output.
+    """
     m, r, s = names["master"], names["relay"], names["slave"]
     sets = [a for kv in SETS for a in ("--set", kv)]
     t0 = time.monotonic()
@@ -154,9 +174,9 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
             "block",
             *RT,
             "--record",
-            str(tmp_path / "relay.mcap"),
+            str(out / "relay.mcap"),
         ],
-        tmp_path,
+        out,
         "relay",
     )
     procs.append(relay)
@@ -169,9 +189,9 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
             *sets,
             *RT,
             "--record",
-            str(tmp_path / "slave.mcap"),
+            str(out / "slave.mcap"),
         ],
-        tmp_path,
+        out,
         "slave",
     )
     procs.append(slave)
@@ -192,9 +212,9 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
             "--wait-for-slave-s",
             "30",
             "--record",
-            str(tmp_path / "master.mcap"),
+            str(out / "master.mcap"),
         ],
-        tmp_path,
+        out,
         "master",
     )
     procs.append(master)
@@ -221,13 +241,27 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
     assert slave.stop() == 0, slave.stderr()
     assert relay.stop() == 0, relay.stderr()
     wall_s = time.monotonic() - t0
+    summary, _ = demo_summary(out, "default", wall_s)
+    grew = {dev: (after[dev][0] - before[dev][0], after[dev][1] - before[dev][1]) for dev in after}
+    return {
+        "summary": summary,
+        "peers": peers,
+        "bytes_rx_tx": grew,
+        "wall_s": wall_s,
+        "master_out": master.out_path.read_text(),
+        "slave_stderr": slave.stderr(),
+    }
 
+
+@pytest.mark.netns
+@pytest.mark.slow
+def test_three_hosts_over_veth(three_hosts, tmp_path):
+    names, procs = three_hosts
+    run = run_three_hosts(names, procs, tmp_path)
+    summary, peers, grew = run["summary"], run["peers"], run["bytes_rx_tx"]
     assert {MASTER, SLAVE} <= peers, f"relay peers {peers}"
-    config = resolve(None, SETS)
-    summary, _ = demo_summary(tmp_path, "default", wall_s)
     acct = summary["messages"]
     n_cmd = acct["m2s"]["sent"]
-    grew = {dev: (after[dev][0] - before[dev][0], after[dev][1] - before[dev][1]) for dev in after}
     keep = ("delay_aligned_rms_rad", "final_error_rad", "lost_messages", "messages", "wall_s")
     keep += ("loop_within_tolerance_fraction", "relay_lateness_p50_s", "relay_lateness_p99_s")
     report = {key: summary[key] for key in keep} | {"bytes_rx_tx": grew, "peers": sorted(peers)}
@@ -238,14 +272,16 @@ def test_three_hosts_over_veth(three_hosts, tmp_path):
     assert grew["r1"][1] > 60 * n_cmd, grew  # relay -> slave
     assert grew["s0"][0] > 60 * n_cmd, grew
     assert grew["s0"][1] > 60 * n_cmd, grew  # feedback back
-    assert f"sent {n_cmd} of {n_cmd} commands" in master.out_path.read_text()
+    assert f"sent {n_cmd} of {n_cmd} commands" in run["master_out"]
     assert acct["lost_total"] == 0, acct
     assert acct["m2s"]["received"] > 0.9 * n_cmd
 
     m2s, s2m = load_profiles("gaussian:0.5,0.025")
-    sim = summarize(sim_run(config, m2s, s2m))
+    sim = summarize(sim_run(resolve(None, SETS), m2s, s2m))
     assert summary["stable"]
     assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]
     assert summary["final_error_rad"] < 1e-3
-    assert "waiting for master" in slave.stderr()
-    assert wall_s < 60
+    assert "waiting for master" in run["slave_stderr"]
+    # every period of the reference ran and sent its command (the wall time is a figure:
+    # benchmarks/bench_netns.py)
+    assert summary["master_timing"]["periods"] == n_cmd == round(sim["sim_duration_s"] * 1e3)

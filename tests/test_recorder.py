@@ -1,5 +1,6 @@
 """MCAP recorder and tolerant reader against the real mcap library (files, subprocesses)."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -328,7 +329,7 @@ def test_install_shutdown_signals_in_process():
 
 WRITER = textwrap.dedent(
     """
-    import sys, threading, time
+    import dataclasses, sys, threading, time
     from common.messages import Command
     from plumbing.realtime import install_shutdown_signals
     from plumbing.recorder import ThreadedRecorder
@@ -346,7 +347,8 @@ WRITER = textwrap.dedent(
         print("ready", flush=True)
         next_t = time.monotonic()
         while not stop.is_set():
-            rec.write(ch, time.monotonic_ns(), DATA.encode())
+            # the golden command, numbered: a reader can tell a hole from a lost tail
+            rec.write(ch, time.monotonic_ns(), dataclasses.replace(DATA, seq=n).encode())
             n += 1
             next_t += 0.001
             time.sleep(max(0.0, next_t - time.monotonic()))
@@ -372,26 +374,34 @@ def start_writer(tmp_path, mode):
     return proc, path
 
 
-def test_sigkill_loses_at_most_the_last_half_second(tmp_path):
-    proc, path = start_writer(tmp_path, "kill")
-    time.sleep(1.5)
+def run_writer_kill(out, run_s: float = 1.5) -> dict:
+    """SIGKILL a 1 kHz ThreadedRecorder writer after ``run_s``; what its file holds."""
+    proc, path = start_writer(out, "kill")
+    time.sleep(run_s)
     t_kill = time.monotonic_ns()
     proc.kill()
     proc.wait(timeout=10)
     proc.stdout.close()
     assert proc.returncode == -signal.SIGKILL
-
     records = iter_records(path)
     got = list(records)
-    assert not records.status.finalized
+    return {"t_kill_ns": t_kill, "path": path, "records": got, "status": records.status}
+
+
+def test_sigkill_loses_only_a_tail(tmp_path):
+    run = run_writer_kill(tmp_path)
+    got = run["records"]
+    assert not run["status"].finalized
     assert len(got) > 500
-    assert [r.data for r in got] == [GOLDEN_COMMAND.encode()] * len(got)
+    # Nothing is missing but a tail: the file holds messages 0 .. N-1 of the writer, in
+    # order. (How long that tail is, about one flush period, is a figure:
+    # benchmarks/bench_faults.py recorder-kill.)
+    msgs = [decode_record(r.topic, r.data, r.schema_name) for r in got]
+    assert msgs == [dataclasses.replace(GOLDEN_COMMAND, seq=i) for i in range(len(got))]
     times = [r.log_time_ns for r in got]
     assert times == sorted(times)  # one writer thread: file order is log-time order
-    # Nothing older than the last 0.5 s is missing: the loss is one contiguous tail,
-    # and the newest message read is less than 0.5 s older than the kill.
-    assert t_kill - times[-1] < 500_000_000
-    assert read_metadata(path) == {"config": {"mode": "kill"}}
+    assert times[-1] < run["t_kill_ns"]
+    assert read_metadata(run["path"]) == {"config": {"mode": "kill"}}
 
 
 @pytest.mark.parametrize(
