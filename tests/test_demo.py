@@ -6,6 +6,7 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -19,23 +20,21 @@ from tools.demo import main as demo_main
 SETS = ["reference.draw_s=6", "reference.hold_s=3"]
 
 
+def run_demo(out: Path, sets: list[str] = SETS, timeout_s: float = 120) -> dict:
+    """``teleop-demo`` on loopback with ``sets``; returns its ``summary.json``."""
+    argv = [sys.executable, "-m", "tools.demo", "--out", str(out)]
+    argv += ["--listen", f"tcp/127.0.0.1:{free_port()}"]
+    for s in sets:
+        argv += ["--set", s]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s)
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "summary.json").read_text())
+
+
 @pytest.mark.slow
 def test_demo_tracks_like_the_simulator(tmp_path):
     out = tmp_path / "run"
-    argv = [
-        sys.executable,
-        "-m",
-        "tools.demo",
-        "--out",
-        str(out),
-        "--listen",
-        f"tcp/127.0.0.1:{free_port()}",
-    ]
-    for s in SETS:
-        argv += ["--set", s]
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_demo(out)
     for name in ("relay.mcap", "slave.mcap", "master.mcap"):
         assert (out / name).stat().st_size > 0
     m2s, s2m = load_profiles("gaussian:0.5,0.025")
@@ -46,9 +45,13 @@ def test_demo_tracks_like_the_simulator(tmp_path):
     assert summary["final_error_rad"] < 1e-3
     assert summary["relay_lateness_p50_s"] is not None
     assert summary["relay_lateness_p99_s"] is not None
+    # every period of the reference ran and sent its command; both loops' timing was
+    # summarized (the fractions and the wall time are figures: benchmarks/bench_stations.py)
+    mt = summary["master_timing"]
+    assert mt["periods"] == mt["commands"] == round(sim["sim_duration_s"] * 1e3)
+    assert summary["messages"]["m2s"]["sent"] == mt["periods"]
     for role in ("master", "slave"):
-        assert 0.9 <= summary["loop_within_tolerance_fraction"][role] <= 1.0
-    assert summary["wall_s"] < 60
+        assert 0.0 <= summary["loop_within_tolerance_fraction"][role] <= 1.0
 
 
 @pytest.mark.parametrize(
