@@ -43,7 +43,7 @@ from common.channel.models import (
     draw_detailed,
 )
 from common.channel.spec import profile_from_dict
-from common.metrics import STABLE_MAX_ERROR_RAD, tracking_metrics
+from common.metrics import is_stable, tracking_metrics
 from common.units import NS_PER_S
 
 #: Histogram bin width of realized delays [ns] (percentile resolution).
@@ -83,7 +83,7 @@ class TrackingCollector:
         self._m_vals = array("d")  # q(2) x(2) p(2) per row
         self._s_stamp = array("q")
         self._s_vals = array("d")  # q(2) x(2) tau(2) per row
-        self._s_cmd = array("q")
+        self._s_cmd = array("d")
         self._stream: _StreamedTracking | None = None
         self._ring = ring
 
@@ -109,15 +109,15 @@ class TrackingCollector:
         q: Sequence[float],
         x: Sequence[float],
         tau: Sequence[float],
-        cmd_seq: int,
+        cmd_pos: float,
     ) -> None:
-        """One ``SlaveState`` row (``q_rad``, ``x_m``, ``tau_nm``, ``cmd_seq``)."""
+        """One ``SlaveState`` row (``q_rad``, ``x_m``, ``tau_nm``, ``cmd_pos``)."""
         if self._stream is not None:
-            self._stream.slave(stamp_ns, (*q, *x, *tau), cmd_seq)
+            self._stream.slave(stamp_ns, (*q, *x, *tau), cmd_pos)
             return
         self._s_stamp.append(stamp_ns)
         self._s_vals.extend((*q, *x, *tau))
-        self._s_cmd.append(cmd_seq)
+        self._s_cmd.append(cmd_pos)
         if len(self._s_stamp) > self.exact_limit:
             self._switch()
 
@@ -139,7 +139,7 @@ class TrackingCollector:
         self._m_vals = array("d")
         self._s_stamp = array("q")
         self._s_vals = array("d")
-        self._s_cmd = array("q")
+        self._s_cmd = array("d")
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The exact-mode arrays ``q_m, x_m, p_est`` (by seq) and windowed slave arrays.
@@ -157,7 +157,7 @@ class TrackingCollector:
         stamps = np.frombuffer(self._m_stamp, dtype=np.int64)
         s_stamp = np.frombuffer(self._s_stamp, dtype=np.int64)
         sv = np.frombuffer(self._s_vals, dtype=np.float64).reshape(-1, 6)
-        s_cmd = np.frombuffer(self._s_cmd, dtype=np.int64)
+        s_cmd = np.frombuffer(self._s_cmd, dtype=np.float64)
         if stamps.size:
             t_first, t_last = int(stamps.min()), int(stamps.max())
             win = (s_stamp >= t_first) & (s_stamp <= t_last)
@@ -171,7 +171,7 @@ class TrackingCollector:
             "q_s": sv[win, 0:2],
             "x_s": sv[win, 2:4],
             "tau_s": sv[win, 4:6],
-            "cmd_seq": s_cmd[win],
+            "cmd_pos": s_cmd[win],
             "slave_stamp_ns": s_stamp[win],
         }
 
@@ -190,7 +190,7 @@ class TrackingCollector:
             q_s=a["q_s"],
             x_s=a["x_s"],
             tau_s=a["tau_s"],
-            cmd_seq=a["cmd_seq"],
+            cmd_pos=a["cmd_pos"],
             finished=finished,
         )
         out["metrics_mode"] = "exact"
@@ -243,6 +243,9 @@ class _StreamedTracking:
         self.unaligned = 0
         self.aligned, self.raw, self.path, self.pred, self.effort = (_SumSq() for _ in range(5))
         self.last_raw: tuple[int, float] = (-1, math.nan)
+        self.last_aligned = math.nan
+        self.started = False  # a slave row with a command was seen
+        self.holds = 0  # rows without a command after that
         self._buf: list[list[Any]] = [[], [], [], [], []]
 
     def master(self, seq: int, stamp_ns: int, vals: tuple[float, ...]) -> None:
@@ -263,8 +266,8 @@ class _StreamedTracking:
         if self.pending:
             self._drain(final=False)
 
-    def slave(self, stamp_ns: int, vals: tuple[float, ...], cmd_seq: int) -> None:
-        self.pending.append((stamp_ns, vals, cmd_seq))
+    def slave(self, stamp_ns: int, vals: tuple[float, ...], cmd_pos: float) -> None:
+        self.pending.append((stamp_ns, vals, cmd_pos))
         self._drain(final=False)
 
     def _row(self, seq: int) -> tuple[float, ...] | None:
@@ -288,14 +291,31 @@ class _StreamedTracking:
                     self.pending.clear()
                 return
             i = self.M
-            if not final and (i > self.max_seq or j > self.max_seq):
+            if not final and (i > self.max_seq or math.ceil(j) > self.max_seq):
                 return  # wait for the master rows this slave row needs
             self.pending.popleft()
             self._process(i, vals, j)
 
     _NAN6 = (math.nan,) * 6
 
-    def _process(self, i: int, vals: tuple[float, ...], j: int) -> None:
+    def _at(self, pos: float) -> tuple[float, ...] | None:
+        """Master row at a fractional position (blend), NaN if missing, None if unaligned."""
+        j = math.floor(pos)
+        m = self._row(j)
+        if m is None:
+            if self.max_seq - self.R < j <= self.max_seq:
+                return self._NAN6  # master row missing from the log: NaN as in exact mode
+            self.unaligned += 1
+            return None
+        g = pos - j
+        if g == 0.0:
+            return m
+        n = self._row(j + 1) if j + 1 <= self.max_seq else m
+        if n is None:
+            return self._NAN6
+        return tuple(a + g * (b - a) for a, b in zip(m, n, strict=True))
+
+    def _process(self, i: int, vals: tuple[float, ...], j: float) -> None:
         self.M += 1
         q0, q1, x0, x1, t0, t1 = vals
         if self.slave_finite and not (math.isfinite(q0) and math.isfinite(q1)):
@@ -303,16 +323,15 @@ class _StreamedTracking:
         b = self._buf
         b[4] += (t0, t1)
         if j >= 0:
-            m = self._row(j)
-            if m is None:
-                if self.max_seq - self.R < j <= self.max_seq:
-                    m = self._NAN6  # master row missing from the log: NaN as in exact mode
-                else:
-                    self.unaligned += 1
+            self.started = True
+            m = self._at(j)
             if m is not None:
                 b[0] += (m[0] - q0, m[1] - q1)
                 b[2].append(math.hypot(m[2] - x0, m[3] - x1))
                 b[3] += (m[4] - q0, m[5] - q1)
+                self.last_aligned = max(abs(m[0] - q0), abs(m[1] - q1))
+        elif self.started:
+            self.holds += 1
         if i <= self.max_seq:
             mi = self._row(i) or self._NAN6
             d0, d1 = mi[0] - q0, mi[1] - q1
@@ -340,16 +359,18 @@ class _StreamedTracking:
         finite = self.slave_finite and master_finite
         al = self.aligned
         aligned_max = (math.nan if al.any_nan else al.max_abs) if al.count else math.nan
-        stable = bool(finished and finite and al.count > 0 and aligned_max < STABLE_MAX_ERROR_RAD)
+        final_aligned = self.last_aligned if al.count else math.nan
         return {
             "delay_aligned_rms_rad": al.rms(),
             "delay_aligned_max_rad": aligned_max,
             "raw_rms_rad": self.raw.rms(),
             "final_error_rad": final,
+            "final_aligned_error_rad": final_aligned,
             "path_error_rms_m": self.path.rms(),
             "prediction_rms_rad": self.pred.rms(),
             "effort_rms_nm": self.effort.rms(),
-            "stable": stable,
+            "hold_s": self.holds * self.dt_s,
+            "stable": is_stable(finished, finite, aligned_max, final_aligned),
             "sim_duration_s": self.M * self.dt_s,
             "unaligned_rows": self.unaligned,
         }

@@ -238,23 +238,66 @@ class ReferenceConfig:
         _finite("reference.scale", self.scale, positive=True)
 
 
+PLAYOUTS = ("adaptive", "newest")
+
+
 @dataclass(frozen=True)
 class ReceiverConfig:
-    """Receive policy of both stations (see common.station.playout.PlayoutBuffer)."""
+    """Receive policy of both stations (common.station.playout, docs/playout.md)."""
 
-    # Delay regulator buffer on top of the minimum observed delay; 0 = newest on arrival. [s]
-    jitter_buffer_s: float = 0.2
+    # "adaptive" (playout delay from transit statistics, smooth changes) or "newest"
+    # (apply the newest message on arrival).
+    playout: str = "adaptive"
+    # Quantile of the relative transit times the playout delay aims at. [-]
+    quantile: float = 0.997
+    # Length of the transit statistics window. [s]
+    window_s: float = 2.0
+    # Added to the quantile. [s]
+    margin_s: float = 0.002
+    # Largest change of the playout delay per second of playout (time-stretch rate). [-]
+    max_rate: float = 0.1
+    # The playout delay moves to its target only once the target is farther than
+    # deadband_s or deadband_spread times the spread (quantile minus median), if more. [s], [-]
+    deadband_s: float = 0.005
+    deadband_spread: float = 0.25
+    # The playout delay stays within this of the fastest message of the window. [s]
+    max_added_s: float = 2.0
+    # A hold (no message to play) at least this long ends with a re-anchor. [s]
+    reanchor_gap_s: float = 0.02
+    # Transit statistics gathered before the first message is played. [s]
+    prime_s: float = 0.1
 
     def __post_init__(self) -> None:
-        _finite("receiver.jitter_buffer_s", self.jitter_buffer_s, nonneg=True)
+        if self.playout not in PLAYOUTS:
+            raise UserError(
+                f"unknown receiver.playout '{self.playout}' (choose from {', '.join(PLAYOUTS)})"
+            )
+        _finite("receiver.quantile", self.quantile, positive=True)
+        if self.quantile > 1.0:
+            raise UserError(f"receiver.quantile must be <= 1, got {self.quantile}")
+        _finite("receiver.window_s", self.window_s, positive=True)
+        _finite("receiver.margin_s", self.margin_s, nonneg=True)
+        _finite("receiver.max_rate", self.max_rate, nonneg=True)
+        if self.max_rate > 0.5:
+            raise UserError(f"receiver.max_rate must be <= 0.5, got {self.max_rate}")
+        _finite("receiver.deadband_s", self.deadband_s, nonneg=True)
+        _finite("receiver.deadband_spread", self.deadband_spread, nonneg=True)
+        _finite("receiver.max_added_s", self.max_added_s, positive=True)
+        _finite("receiver.reanchor_gap_s", self.reanchor_gap_s, positive=True)
+        _finite("receiver.prime_s", self.prime_s, nonneg=True)
 
 
 @dataclass(frozen=True)
 class SlaveSafetyConfig:
     """Slave station safety (networked stations)."""
 
-    # No valid command for this long: hold position with damping. [s]
-    watchdog_s: float = 0.2
+    # No new command for this long: hold position with damping. Until then the slave
+    # coasts on the last command (its references and gains, no feed-forward torque); make
+    # it longer than the delay steps the link may take. [s]
+    watchdog_s: float = 1.0
+    # The hold stops the joints where they would coast to on the nominal model, at most
+    # this far from where they are. [rad]
+    max_hold_reach_rad: float = 0.2
     # Commands older than this (by the slave's receive order / stamp) are rejected. [s]
     max_command_age_s: float = 2.0
     # Natural frequency of the position hold (pole placement on J_nom, zeta = 1). [rad/s]
@@ -266,6 +309,7 @@ class SlaveSafetyConfig:
     def __post_init__(self) -> None:
         for name in (
             "watchdog_s",
+            "max_hold_reach_rad",
             "max_command_age_s",
             "hold_omega_n_rad_s",
             "max_command_torque_nm",

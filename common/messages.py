@@ -68,6 +68,7 @@ __all__ = [
     "MasterState",
     "Message",
     "MessageError",
+    "PlayoutState",
     "MessageSpec",
     "RelayRecord",
     "SlaveState",
@@ -317,12 +318,17 @@ class Feedback(Message):
     cmd_stamp_ns: Int64
     # That command's epoch.
     cmd_epoch: UInt64
+    # Playout position of the command applied: cmd_seq plus the fraction of the blend
+    # toward the next one received; -1 if none.
+    cmd_pos: Float64
     # Joint position [rad].
     q_rad: Vec2
     # Joint velocity [rad/s].
     dq_rad_s: Vec2
     # Torque applied, DOB included [N·m].
     tau_nm: Vec2
+    # Slave DOB estimate: dynamics beyond the nominal model, contact included [N·m].
+    tau_dis_hat_nm: Vec2
     # Bit 0: FEEDBACK_FLAG_WATCHDOG_HOLD, bit 1: FEEDBACK_FLAG_TORQUE_LIMITED.
     flags: UInt64
 
@@ -379,6 +385,8 @@ class SlaveState(Message):
     tau_dis_hat_nm: Vec2
     # Seq of the command applied (NO_SEQ if none).
     cmd_seq: Int64
+    # Its playout position (as Feedback.cmd_pos), -1 if none.
+    cmd_pos: Float64
     # Age of that command at application [ns].
     cmd_age_ns: Int64
     loop_late_ns: Int64
@@ -386,6 +394,47 @@ class SlaveState(Message):
     flags: UInt64
     # Commands rejected so far (stale, wrong epoch, undecodable).
     rejected_total: UInt64
+
+
+@cython.dataclasses.dataclass(frozen=True)
+class PlayoutState(Message):
+    """A station's receive playout after its period (log only; common.station.playout).
+
+    The counters are totals since the station started.
+    """
+
+    stamp_ns: Int64
+    # The station's step index.
+    seq: UInt64
+    # DIRECTION_M2S (the slave's commands) or DIRECTION_S2M (the master's feedback).
+    direction: UInt64
+    # Playout position (seq plus blend fraction), -1 before the first message.
+    position: Float64
+    # Playout offset D and its target D*: release time of seq s is D + s * period, on the
+    # receiver's clock minus the sender's (one-way delay plus clock offset) [ns].
+    offset_ns: Float64
+    target_ns: Float64
+    # Messages handed to the playout.
+    received: UInt64
+    # Arrived after their place was passed.
+    late: UInt64
+    duplicate: UInt64
+    # Passed while there.
+    released: UInt64
+    # Passed while missing (lost or late).
+    skipped: UInt64
+    # Periods without a new position (hold).
+    repeated: UInt64
+    # Periods whose blend bridged a missing message.
+    interpolated: UInt64
+    # Periods in which the offset moved toward its target.
+    stretched: UInt64
+    # Holds that ended with a re-anchor.
+    reanchors: UInt64
+    # Duration of the current hold, 0 if playing [ns].
+    gap_ns: Int64
+    # Sum over released messages of release minus arrival time [ns].
+    added_ns_sum: Float64
 
 
 @cython.dataclasses.dataclass(frozen=True)
@@ -418,6 +467,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Feedback,
     MasterState,
     SlaveState,
+    PlayoutState,
     RelayRecord,
 )
 
@@ -483,6 +533,8 @@ class TopicKeys:
     s2m_delivered: str
     master_state: str
     slave_state: str
+    master_playout: str
+    slave_playout: str
     relay_m2s: str
     relay_s2m: str
 
@@ -502,6 +554,8 @@ def keys(pair: str) -> TopicKeys:
         s2m_delivered=f"{p}/s2m/delivered",
         master_state=f"{p}/master/state",
         slave_state=f"{p}/slave/state",
+        master_playout=f"{p}/master/playout",
+        slave_playout=f"{p}/slave/playout",
         relay_m2s=f"{p}/relay/m2s",
         relay_s2m=f"{p}/relay/s2m",
     )
@@ -522,6 +576,8 @@ def topics(pair: str) -> dict[str, type[Message]]:
         k.s2m_delivered: Feedback,
         k.master_state: MasterState,
         k.slave_state: SlaveState,
+        k.master_playout: PlayoutState,
+        k.slave_playout: PlayoutState,
         k.relay_m2s: RelayRecord,
         k.relay_s2m: RelayRecord,
     }

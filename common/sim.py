@@ -43,6 +43,7 @@ from common.messages import (
     DIRECTION_M2S,
     DIRECTION_S2M,
     MasterState,
+    PlayoutState,
     RelayRecord,
     SlaveState,
 )
@@ -54,6 +55,7 @@ from common.station.build import (
     master_params,
     period_ns,
     reference_from_config,
+    run_duration_s,
     simulated_master,
     simulated_slave,
     slave_params,
@@ -80,7 +82,7 @@ SIM_EPOCH = 1
 # What a sink is told a message is (index into TOPIC_ROLES, field names of
 # common.messages.TopicKeys).
 M2S_SENT, M2S_DELIVERED, S2M_SENT, S2M_DELIVERED, MASTER_STATE, SLAVE_STATE = range(6)
-RELAY_M2S, RELAY_S2M = 6, 7
+RELAY_M2S, RELAY_S2M, MASTER_PLAYOUT, SLAVE_PLAYOUT = 6, 7, 8, 9
 TOPIC_ROLES = (
     "m2s_sent",
     "m2s_delivered",
@@ -90,6 +92,8 @@ TOPIC_ROLES = (
     "slave_state",
     "relay_m2s",
     "relay_s2m",
+    "master_playout",
+    "slave_playout",
 )
 #: ``sink(role, log_time_ns, message)``: role is one of the constants above.
 Sink = Callable[[int, int, Any], None]
@@ -108,6 +112,10 @@ class Columns(NamedTuple):
     # slave only (None for the master)
     tau_nm: np.ndarray | None  # motor torque [N m]
     cmd_seq: np.ndarray | None  # seq of the command applied (-1: none)
+    cmd_pos: np.ndarray | None  # its playout position (-1: none)
+    # the station's playout (PlayoutState fields): slave m2s, master s2m
+    playout_offset_ns: np.ndarray  # D [ns]
+    playout_target_ns: np.ndarray  # D* [ns]
 
 
 class SimLog(NamedTuple):
@@ -125,6 +133,9 @@ class SimLog(NamedTuple):
     s2m_delivered: np.ndarray
     m2s_delay_ns: np.ndarray  # drawn delay per sent command (-1 if lost)
     s2m_delay_ns: np.ndarray
+    # the playouts' last records (totals): the slave's of commands, the master's of feedback
+    m2s_playout: PlayoutState
+    s2m_playout: PlayoutState
     rejected_commands: int
     diverged: bool
 
@@ -156,7 +167,8 @@ def run(
     """Simulate one run.
 
     Args:
-        config: resolved configuration (``run.duration_s`` 0 = reference length).
+        config: resolved configuration (``run.duration_s`` 0: see
+            :func:`common.station.build.run_duration_s`).
         m2s: master-to-slave channel profile.
         s2m: slave-to-master channel profile.
         duration_s: overrides ``config.run.duration_s``. [s]
@@ -169,20 +181,20 @@ def run(
     wall0 = time.perf_counter()
     dt = config.run.dt_s
     robot = device_robot(config, "master")
-    dur = duration_s if duration_s is not None else config.run.duration_s
-    if dur > 0.0:
+    bounds = (delay_upper_bound_s(m2s), delay_upper_bound_s(s2m))
+    if (duration_s if duration_s is not None else config.run.duration_s) > 0.0:
+        dur = run_duration_s(config, 0.0, bounds, duration_s)
         n = int(round(dur / dt))
         # A run shorter than the reference needs only its first n samples.
         reference = reference_from_config(config, robot, max_samples=n)
     else:
         reference = reference_from_config(config, robot)
-        dur = reference.duration_s
+        dur = run_duration_s(config, reference.duration_s, bounds, duration_s)
         n = int(round(dur / dt))
     if n < 1:
         raise UserError(f"duration {dur:g} s is shorter than one loop period ({dt:g} s)")
     master = simulated_master(config, reference, robot)
     slave = simulated_slave(config, reference)
-    bounds = (delay_upper_bound_s(m2s), delay_upper_bound_s(s2m))
     mp = master_params(config, bounds)
     sp = slave_params(config)
     rngs = (
@@ -283,19 +295,22 @@ class _Link:
 class _Columns:
     """The per-period columns :class:`SimLog` keeps, written through typed views."""
 
-    master: Any  # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m
+    master: Any  # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m, playout offset, target
     _m: cython.double[:, ::1]
-    slave: Any  # q_rad, x_m, tau_nm, cmd_seq
+    slave: Any  # q_rad, x_m, tau_nm, cmd_seq, cmd_pos, playout offset, target
     _s: cython.double[:, ::1]
 
     def __init__(self, n: int) -> None:
-        self.master = np.zeros((n, 12))
+        self.master = np.zeros((n, 14))
         self._m = self.master
-        self.slave = np.zeros((n, 7))
+        self.slave = np.zeros((n, 10))
         self._s = self.slave
 
     @cython.ccall
-    def record(self, k: cython.Py_ssize_t, m: MasterState, s: SlaveState) -> None:
+    def record(
+        self, k: cython.Py_ssize_t, m: MasterState, s: SlaveState, mp: PlayoutState,
+        sp: PlayoutState,
+    ) -> None:  # fmt: skip
         """Row ``k`` from the period's state messages (their fields, see :class:`Columns`)."""
         mv = self._m
         sv = self._s
@@ -305,25 +320,33 @@ class _Columns:
         mv[k, 6], mv[k, 7] = m.u_nm
         mv[k, 8], mv[k, 9] = m.q_ref_rad
         mv[k, 10], mv[k, 11] = m.x_ref_m
+        mv[k, 12] = mp.offset_ns
+        mv[k, 13] = mp.target_ns
         sv[k, 0], sv[k, 1] = s.q_rad
         sv[k, 2], sv[k, 3] = s.x_m
         sv[k, 4], sv[k, 5] = s.tau_nm
         sv[k, 6] = s.cmd_seq
+        sv[k, 7] = s.cmd_pos
+        sv[k, 8] = sp.offset_ns
+        sv[k, 9] = sp.target_ns
 
     def columns(self, n: int) -> tuple[Columns, Columns]:
         """The first ``n`` rows, as named columns."""
         m, s = self.master[:n], self.slave[:n]
-        no_slave = dict(tau_nm=None, cmd_seq=None)
+        no_slave = dict(tau_nm=None, cmd_seq=None, cmd_pos=None)
         no_master = dict(p_e_rad=None, u_nm=None, q_ref_rad=None, x_ref_m=None)
         return (
             Columns(
                 q_rad=m[:, 0:2].copy(), x_m=m[:, 2:4].copy(), p_e_rad=m[:, 4:6].copy(),
                 u_nm=m[:, 6:8].copy(), q_ref_rad=m[:, 8:10].copy(), x_ref_m=m[:, 10:12].copy(),
+                playout_offset_ns=m[:, 12].copy(), playout_target_ns=m[:, 13].copy(),
                 **no_slave,
             ),
             Columns(
                 q_rad=s[:, 0:2].copy(), x_m=s[:, 2:4].copy(), tau_nm=s[:, 4:6].copy(),
-                cmd_seq=s[:, 6].astype(np.int64), **no_master,
+                cmd_seq=s[:, 6].astype(np.int64), cmd_pos=s[:, 7].copy(),
+                playout_offset_ns=s[:, 8].copy(), playout_target_ns=s[:, 9].copy(),
+                **no_master,
             ),
         )  # fmt: skip
 
@@ -381,7 +404,9 @@ def _periods(
                 sink(M2S_SENT, t_ns, mo.command)
                 sink(MASTER_STATE, t_ns, mo.log)
                 sink(SLAVE_STATE, t_ns, so.log)
-            cols.record(k, mo.log, so.log)
+                sink(MASTER_PLAYOUT, t_ns, mo.playout)
+                sink(SLAVE_PLAYOUT, t_ns, so.playout)
+            cols.record(k, mo.log, so.log, mo.playout, so.playout)
             # plants, inputs held over the period
             try:
                 master.apply(mo.tau_motor)
@@ -407,6 +432,8 @@ def _periods(
         s2m_delivered=s2m.delivered[: s2m.n_delivered].copy(),
         m2s_delay_ns=m2s.drawn[:n_done],
         s2m_delay_ns=s2m.drawn[:n_done],
+        m2s_playout=so.playout,
+        s2m_playout=mo.playout,
         rejected_commands=ss.rejected,
         diverged=diverged,
     )

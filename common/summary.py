@@ -10,7 +10,13 @@ from __future__ import annotations
 from typing import Any
 
 from common.channel.spec import format_spec
-from common.metrics import delay_stats, json_safe, tracking_metrics
+from common.metrics import (
+    delay_stats,
+    json_safe,
+    playout_keys,
+    playout_summary,
+    tracking_metrics,
+)
 from common.sim import SimResult
 
 
@@ -26,7 +32,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
         q_s=s.q_rad,
         x_s=s.x_m,
         tau_s=s.tau_nm,
-        cmd_seq=s.cmd_seq,
+        cmd_pos=s.cmd_pos,
         finished=not log.diverged,
     )
     summary["wall_s"] = result.wall_s
@@ -43,5 +49,10 @@ def summarize(result: SimResult) -> dict[str, Any]:
         m2s_delay=delay_stats(log.m2s_delay_ns),
         s2m_delay=delay_stats(log.s2m_delay_ns),
         rejected_commands=log.rejected_commands,
+    )
+    summary.update(
+        playout_keys(
+            playout_summary(log.m2s_playout, log.dt_s), playout_summary(log.s2m_playout, log.dt_s)
+        )
     )
     return json_safe(summary)

@@ -44,6 +44,7 @@ from common.station.build import (
     master_params,
     period_ns,
     reference_from_config,
+    run_duration_s,
 )
 from common.station.master import master_init, master_period
 from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
@@ -74,7 +75,7 @@ def build_parser() -> UserErrorParser:
     p.add_argument(
         "--duration-s",
         type=nonneg_float,
-        help="run length [s] (default: config run.duration_s, 0 = reference plus hold)",
+        help="run length [s] (default: config run.duration_s, 0 = reference plus one round trip)",
     )
     p.add_argument(
         "--wait-for-slave-s",
@@ -149,9 +150,8 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
     epoch = random_epoch()
     dt = config.run.dt_s
     device = load_device(args.device, config, "master", args.device_option)
-    dur = args.duration_s if args.duration_s is not None else config.run.duration_s
-    if dur <= 0.0:
-        dur = reference_from_config(config, device_robot(config, "master")).duration_s
+    reference_s = reference_from_config(config, device_robot(config, "master")).duration_s
+    dur = run_duration_s(config, reference_s, bounds, args.duration_s)
     n = int(round(dur / dt))
     mp = master_params(config, bounds)
     metadata = {

@@ -24,6 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from common.channel.spec import format_spec
+from common.metrics import at_position
 from common.sim import SimResult
 from common.units import NS_PER_S
 
@@ -85,13 +86,14 @@ def _aligned(result: SimResult, a_m: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """Master-side array at the command each slave period applied, minus the slave's ``q``.
 
     Returns:
-        ``(t, a_m[cmd_seq] - q_s)`` over the periods with an applied command. [s], [rad]
+        ``(t, a_m[cmd_pos] - q_s)`` over the periods with an applied command (``a_m``
+        blended at fractional positions). [s], [rad]
     """
     log = result.log
-    n = min(_n_valid(result), len(log.slave.cmd_seq))
-    seq = np.asarray(log.slave.cmd_seq[:n])
-    valid = (seq >= 0) & (seq < len(a_m))
-    return log.t_s[:n][valid], a_m[seq[valid]] - log.slave.q_rad[:n][valid]
+    n = min(_n_valid(result), len(log.slave.cmd_pos))
+    pos = np.asarray(log.slave.cmd_pos[:n])
+    valid = (pos >= 0) & (pos <= len(a_m) - 1)
+    return log.t_s[:n][valid], at_position(a_m, pos[valid]) - log.slave.q_rad[:n][valid]
 
 
 def _draw_path(ax: Axes, result: SimResult, *, legend: bool) -> None:
@@ -116,7 +118,7 @@ def plot_run(result: SimResult, out_dir: Path, prefix: str = "") -> list[Path]:
 
     Files (each name preceded by ``prefix``): ``path.png`` (handle paths, master solid,
     slave dashed, reference dotted, equal axes), ``joints.png`` (joint angles versus time),
-    ``errors.png`` (``q_m[cmd_seq] - q_s`` and ``p_est[cmd_seq] - q_s`` versus time) and
+    ``errors.png`` (``q_m[cmd_pos] - q_s`` and ``p_est[cmd_pos] - q_s`` versus time) and
     ``delays.png`` (histograms of the drawn one-way delays, lost messages left out).
 
     Args:

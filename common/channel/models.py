@@ -166,7 +166,10 @@ class Ar1Delay:
 
 @dataclass(frozen=True, slots=True)
 class TraceDelay:
-    """Delay read from a ``(t_s, delay_s)`` series, evaluated at the arrival time."""
+    """Delay read from a ``(t_s, delay_s)`` series, evaluated at the arrival time.
+
+    Also the shape of a ``step:`` or ``ramp:`` spec, optionally with Gaussian jitter.
+    """
 
     # row times since channel start [s], strictly increasing
     times_s: tuple[float, ...]
@@ -178,8 +181,13 @@ class TraceDelay:
     end: str = "loop"
     # where the series came from (for logs only)
     path: str = ""
+    # Gaussian jitter added to every message's delay (standard deviation) [s]
+    std_s: float = 0.0
+    # the step:/ramp: spec it was built from ('' for a trace file)
+    shape: str = ""
 
     def __post_init__(self) -> None:
+        _check_nonnegative("trace std_s", self.std_s)
         if not self.times_s or len(self.times_s) != len(self.delays_s):
             raise UserError("trace needs at least one row and as many delays as times")
         for t, d in zip(self.times_s, self.delays_s, strict=True):
@@ -487,7 +495,10 @@ def _sample_delay_s(
             )
         return value, value
     start_ns = t_in_ns if state.start_ns is None else state.start_ns
-    return trace_delay_s(model, (t_in_ns - start_ns) / NS_PER_S), None
+    value = trace_delay_s(model, (t_in_ns - start_ns) / NS_PER_S)
+    if model.std_s > 0.0:
+        value += model.std_s * normals.draw()
+    return value, None
 
 
 @cython.ccall
@@ -674,7 +685,7 @@ def delay_upper_bound_s(profile: ChannelProfile) -> float:
     elif isinstance(d, UniformDelay):
         bound = d.high_s
     elif isinstance(d, TraceDelay):
-        bound = max(d.delays_s)
+        bound = max(d.delays_s) + DELAY_BOUND_SIGMAS * d.std_s
     elif isinstance(d, ReplayDelay):
         bound = d.bound_s
     else:  # pragma: no cover - exhaustive over DelayModel

@@ -48,6 +48,8 @@ _SPEC_FORMS = {
     "uniform": "uniform:LOW_S,HIGH_S",
     "ar1": "ar1:MEAN_S,STD_S,TAU_S",
     "trace": "trace:PATH.csv[,hold|linear][,loop|once]",
+    "step": "step:BEFORE_S,AFTER_S,AT_S[,STD_S]",
+    "ramp": "ramp:FROM_S,TO_S,START_S,END_S[,STD_S]",
 }
 _PROFILE_KEYS = ("delay", "ordering", "loss", "duplicate", "min_delay_s")
 
@@ -97,11 +99,36 @@ def parse_delay_model(
             return UniformDelay(*_numbers(text, kind, body, 2))
         if kind == "ar1":
             return Ar1Delay(*_numbers(text, kind, body, 3))
+        if kind in ("step", "ramp"):
+            return _shape(text, kind, body)
     except UserError as exc:
         if str(exc).startswith("bad delay spec"):
             raise
         raise UserError(f"bad delay spec {text!r}: {exc}") from None
     return _parse_trace_spec(text, body, base_dir, read_text)
+
+
+def _shape(text: str, kind: str, body: str) -> TraceDelay:
+    """A step or ramp of the delay at a time since the channel's first message."""
+    n = 3 if kind == "step" else 4
+    values = _numbers(text, kind, body, n + 1 if body.count(",") == n else n)
+    std_s = values[n] if len(values) > n else 0.0
+    if kind == "step":
+        before, after, at = values[:3]
+        if at <= 0.0:
+            raise UserError(f"step time AT_S must be > 0, got {at!r}")
+        times, delays, interpolation = (0.0, at), (before, after), "hold"
+    else:
+        start_d, end_d, t0, t1 = values[:4]
+        if not 0.0 <= t0 < t1:
+            raise UserError(f"ramp needs 0 <= START_S < END_S, got {t0!r}, {t1!r}")
+        times, delays, interpolation = (0.0, t0, t1), (start_d, start_d, end_d), "linear"
+        if t0 == 0.0:
+            times, delays = (0.0, t1), (start_d, end_d)
+    shape = f"{kind}:" + ",".join(_fmt(v) for v in values[:n])
+    if std_s:
+        shape += f",{_fmt(std_s)}"
+    return TraceDelay(times, delays, interpolation, "once", "", std_s, shape)
 
 
 def _parse_trace_spec(
@@ -354,6 +381,8 @@ def format_delay_spec(model: DelayModel) -> str:
         return f"ar1:{_fmt(model.mean_s)},{_fmt(model.std_s)},{_fmt(model.tau_s)}"
     if isinstance(model, ReplayDelay):
         return f"replay:<{len(model.delays_ns)} recorded messages>"
+    if model.shape:
+        return model.shape
     return f"trace:{model.path or '<inline>'},{model.interpolation},{model.end}"
 
 
@@ -415,6 +444,8 @@ def describe(profile: ChannelProfile) -> dict[str, Any]:
             "end": model.end,
             "times_s": list(model.times_s),
             "delays_s": list(model.delays_s),
+            "std_s": model.std_s,
+            "shape": model.shape,
         }
     loss: dict[str, Any] | None
     if profile.loss is None:
@@ -496,7 +527,9 @@ def _delay_from_dict(d: Any) -> DelayModel:
             tuple(float(x) for x in d["delays_s"]),
             d.get("interpolation", "hold"),
             d.get("end", "loop"),
-            d.get("path", ""),
+            _as_str(d.get("path", ""), "path"),
+            _as_float(d.get("std_s", 0.0), "std_s"),
+            _as_str(d.get("shape", ""), "shape"),
         )
     if model not in _DELAY_FIELDS:
         raise UserError(f"profile delay: unknown model {model!r}")

@@ -10,8 +10,10 @@ Methods (same DOBs and the same PD gains wherever the methods share them):
     The paper: PD on the SMO prediction, ``u = Kp (q_m - p_e) + Kd (dq_m - w_e)`` (eq. 37).
 ``smo-dc``
     The same with Smith-style drift correction from the measured round trip: the slave echoes
-    the index ``k_cmd`` of the command it was applying when it sampled ``p_d``, and
-    ``x_c = x_e + (x_d - x_e[k_cmd])`` replaces ``x_e`` (``docs/method.md``, section 4).
+    the playout position ``k_cmd`` (fractional while its playout blends two commands) of the
+    command it was applying when it sampled ``p_d``, and the prediction ``x_e`` plus the
+    mismatch ``x_d - x_e[k_cmd]`` (the history blended at ``k_cmd``) carried forward on the
+    nominal model from ``k_cmd`` to ``k`` replaces ``x_e`` (``docs/method.md``, section 4).
 ``pd``
     PD on the delayed feedback, no compensation: ``u = Kp (q_m - p_d) + Kd (dq_m - w_d)``.
 ``plike``
@@ -22,6 +24,9 @@ Methods (same DOBs and the same PD gains wherever the methods share them):
 ``cdob``
     Natori et al. (2004) communication disturbance observer on the master:
     ``d_net = Q_c [u - P_n^{-1} y_s(t - T2)]``, ``x_hat = x_d + P_n d_net``, PD on ``x_hat``.
+    Discretized exactly for the nominal model, like the DOB: ``P_n^{-1} y`` over a period
+    is the torque that explains the newest delayed velocity sample under a zero-order
+    hold, ``Q_c`` has its exact pole, and ``P_n d_net`` is the ZOH model response.
 
 Tuning rules (no method is tuned by hand):
 
@@ -81,9 +86,11 @@ class ControlInput:
     dq_m: Pair  # master joint velocity [rad/s]
     p_d: Pair  # newest delayed slave position [rad]
     w_d: Pair  # newest delayed slave velocity [rad/s]
-    # seq of the command the slave applied when p_d was sampled (-1: none)
-    fb_cmd_seq: Int
+    # playout position of the command the slave applied when p_d was sampled (-1: none)
+    fb_cmd_pos: float
     fb_seq: Int = -1  # seq of the newest feedback received (-1: none yet)
+    # how far the feedback playout moved this period [periods] (0 while it holds)
+    fb_advance: float = 1.0
 
 
 @cython.dataclasses.dataclass
@@ -110,8 +117,26 @@ class ControllerState:
     aligned: bool
     # smo-dc: ring of past predictions, index k % len (mutated in place, owned by this state)
     history: list | None
-    # cdob: low-pass state, network-disturbance model (p, w) and last u
+    # cdob: network-disturbance estimate, its model response (p, w), last u, last w_d
     cdob: tuple | None
+
+
+@cython.ccall
+def _history_at(hist: list, pos: float, n: Int) -> tuple:
+    """The prediction history at fractional command position ``pos`` (linear blend)."""
+    j: Int = int(pos)
+    g: float = pos - j
+    a = hist[j % n]
+    if g == 0.0:
+        return a
+    b = hist[(j + 1) % n]
+    f: float = 1.0 - g
+    return (
+        f * a[0] + g * b[0],
+        f * a[1] + g * b[1],
+        f * a[2] + g * b[2],
+        f * a[3] + g * b[3],
+    )
 
 
 @cython.cclass
@@ -192,7 +217,7 @@ class Controller:
         history = None
         if self.method == "smo-dc":
             history = [(q0[0], q0[1], 0.0, 0.0)] * self.history_len
-        cdob = (ZERO, ZERO, ZERO, ZERO) if self.method == "cdob" else None
+        cdob = (ZERO, ZERO, ZERO, ZERO, ZERO) if self.method == "cdob" else None
         return ControllerState(smo=smo_state, aligned=False, history=history, cdob=cdob)
 
     def _align(self, state: ControllerState, p_d: Pair) -> ControllerState:
@@ -211,6 +236,28 @@ class Controller:
         return ControllerState(smo_state, True, history, state.cdob)
 
     @cython.ccall
+    def _corrected(self, s: SmoState, inp: ControlInput, h: tuple, age_s: float) -> tuple:
+        """smo-dc: the prediction plus the measured mismatch, carried forward ``age_s``.
+
+        The mismatch ``(x_d - x_e[k_cmd])`` between the slave and the prediction made for
+        the command it applied evolves freely on the nominal model (both receive the same
+        torques from then on): ``dw = w0 e^{-a t}``, ``dp = p0 + w0 (1 - e^{-a t}) / a``
+        with ``a = b/J``, over the ``age_s`` from command ``k_cmd`` to this one.
+        """
+        p_out = [0.0, 0.0]
+        w_out = [0.0, 0.0]
+        for i in (0, 1):
+            a: float = self.b_nom[i] / self.J_nom[i]
+            dp: float = inp.p_d[i] - h[i]
+            dw: float = inp.w_d[i] - h[2 + i]
+            at: float = a * age_s
+            decay: float = math.exp(-at)
+            reach: float = (1.0 - decay) / a if at > 1e-9 else age_s
+            p_out[i] = s.p_e[i] + dp + dw * reach
+            w_out[i] = s.w_e[i] + dw * decay
+        return (p_out[0], p_out[1]), (w_out[0], w_out[1])
+
+    @cython.ccall
     def step(self, state: ControllerState, inp: ControlInput) -> tuple:
         """One master period: the command for the slave and the master-side torque."""
         kp, kd = self.gains
@@ -225,17 +272,19 @@ class Controller:
                 hist = state.history
                 n = self.history_len
                 hist[inp.k % n] = (s.p_e[0], s.p_e[1], s.w_e[0], s.w_e[1])
-                j = inp.fb_cmd_seq
-                if j >= 0 and inp.k - j < n:
-                    h = hist[j % n]
-                    p_est = (s.p_e[0] + inp.p_d[0] - h[0], s.p_e[1] + inp.p_d[1] - h[1])
-                    w_est = (s.w_e[0] + inp.w_d[0] - h[2], s.w_e[1] + inp.w_d[1] - h[3])
+                pos: float = inp.fb_cmd_pos
+                if pos >= 0.0 and inp.k - pos < n - 1:
+                    h = _history_at(hist, pos, n)
+                    p_est, w_est = self._corrected(s, inp, h, (inp.k - pos) * self.dt_s)
             u = (
                 kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
                 kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
             )
             new = ControllerState(
-                smo_step(self.smo, s, u, inp.p_d, inp.w_d), state.aligned, state.history, None
+                smo_step(self.smo, s, u, inp.p_d, inp.w_d, inp.fb_advance),
+                state.aligned,
+                state.history,
+                None,
             )
             return new, ControlOutput(u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est)
         if m == "pd":
@@ -259,28 +308,32 @@ class Controller:
                 ZERO, q_m, ZERO, K, kd_s, flags, tau_master, inp.p_d, inp.w_d
             )
         # cdob
-        zc, pz, wz, u_prev = state.cdob
-        g = self.cdob_cutoff_rad_s
+        d_prev, pz, wz, u_prev, w_prev = state.cdob
         a = self.cdob_pole
-        J, b = self.J_nom, self.b_nom
-        zc_new = [0.0, 0.0]
         d_hat = [0.0, 0.0]
+        pz_new = [0.0, 0.0]
+        wz_new = [0.0, 0.0]
+        lag: float = 1.0 - inp.fb_advance
         for i in (0, 1):
-            zc_new[i] = a * zc[i] + (1.0 - a) * (u_prev[i] + (g * J[i] - b[i]) * inp.w_d[i])
-            d_hat[i] = zc_new[i] - g * J[i] * inp.w_d[i]
-        p_est = (inp.p_d[0] + pz[0], inp.p_d[1] + pz[1])
-        w_est = (inp.w_d[0] + wz[0], inp.w_d[1] + wz[1])
+            al, be, ga, de = self.cdob_zoh[i]
+            # The exact residual of the nominal model over the last period (as the DOB):
+            # the torque sent minus the torque that explains the newest velocity sample.
+            residual: float = u_prev[i] - (inp.w_d[i] - al * w_prev[i]) / be
+            d_hat[i] = a * d_prev[i] + (1.0 - a) * residual
+            # While the feedback playout holds (or runs slow), the measurement's time lags
+            # the master's: its own motion w_d over the lag belongs to the estimate.
+            pz_new[i] = pz[i] + ga * wz[i] + de * d_hat[i] + lag * ga * inp.w_d[i]
+            wz_new[i] = al * wz[i] + be * d_hat[i]
+        p_est = (inp.p_d[0] + pz_new[0], inp.p_d[1] + pz_new[1])
+        w_est = (inp.w_d[0] + wz_new[0], inp.w_d[1] + wz_new[1])
         u = (
             kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
             kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
         )
-        pz_new = [0.0, 0.0]
-        wz_new = [0.0, 0.0]
-        for i in (0, 1):
-            al, be, ga, de = self.cdob_zoh[i]
-            pz_new[i] = pz[i] + ga * wz[i] + de * d_hat[i]
-            wz_new[i] = al * wz[i] + be * d_hat[i]
-        cd = ((zc_new[0], zc_new[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u)
+        cd = (
+            (d_hat[0], d_hat[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u,
+            (inp.w_d[0], inp.w_d[1]),
+        )  # fmt: skip
         return ControllerState(None, False, None, cd), ControlOutput(
             u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est
         )

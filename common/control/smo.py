@@ -126,7 +126,9 @@ def _switch(sigma: float, phi: float) -> float:
 
 
 @cython.ccall
-def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) -> SmoState:
+def smo_step(
+    params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair, advance: float = 1.0
+) -> SmoState:
     """Advance the observer one period.
 
     Call order in a loop period: read ``state.p_e, state.w_e`` (prediction for the command
@@ -139,6 +141,10 @@ def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) 
         u: control torque sent to the slave this period. [N m]
         p_d: newest delayed slave position p(t - T2). [rad]
         w_d: newest delayed slave velocity w(t - T2). [rad/s]
+        advance: how far the measurement's time ``t - T2`` moved this period, in periods:
+            1 at a constant delay, ``1 ± rate`` while the receiver's playout changes its
+            delay, 0 while it holds (no new measurement). The observer part (15), (19)-(25)
+            runs on the measurement's time, the prediction (26) on the master's.
 
     Returns:
         The next state.
@@ -155,11 +161,11 @@ def smo_step(params: SmoParams, state: SmoState, u: Pair, p_d: Pair, w_d: Pair) 
     )
     p_hat_0, eta_0, p_e_0, w_e_0 = _joint_step(
         C, dt, phi, sgn, K[0] / J[0], J[0], alpha[0], beta[0], gamma[0], delta[0],
-        state.p_hat[0], state.eta[0], state.p_e[0], state.w_e[0], u[0], p_d[0], w_d[0],
+        state.p_hat[0], state.eta[0], state.p_e[0], state.w_e[0], u[0], p_d[0], w_d[0], advance,
     )  # fmt: skip
     p_hat_1, eta_1, p_e_1, w_e_1 = _joint_step(
         C, dt, phi, sgn, K[1] / J[1], J[1], alpha[1], beta[1], gamma[1], delta[1],
-        state.p_hat[1], state.eta[1], state.p_e[1], state.w_e[1], u[1], p_d[1], w_d[1],
+        state.p_hat[1], state.eta[1], state.p_e[1], state.w_e[1], u[1], p_d[1], w_d[1], advance,
     )  # fmt: skip
     return SmoState((p_hat_0, p_hat_1), (eta_0, eta_1), (p_e_0, p_e_1), (w_e_0, w_e_1))
 
@@ -183,20 +189,23 @@ def _joint_step(
     u: float,
     p_d: float,
     w_d: float,
+    advance: float,
 ) -> tuple[float, float, float, float]:
     """:func:`smo_step` for one joint: the next (p_hat, eta, p_e, w_e).
 
-    ``gain`` is K/J, the other arguments are the joint's fields of the parameters, state
-    and inputs of :func:`smo_step`.
+    ``gain`` is K/J; the observer steps ``advance * dt`` of the measurement's time and its
+    correction enters the prediction at that rate; the other arguments are the joint's
+    fields of the parameters, state and inputs of :func:`smo_step`.
     """
-    half = 0.5 * dt
+    dt_obs = advance * dt
+    half = 0.5 * dt_obs
     p_hat_k = p_hat + half * w_d  # complete the trapezoid: p^_k
     sigma = -eta + C * (p_d - p_hat_k)  # (19)-(21): e = p_d - p^, de/dt = -eta
     # eta' = -C eta + s (K/J) sgn(sigma)   (from (16), (24), (25))
-    eta_next = eta + dt * (-C * eta + sgn * gain * _switch(sigma, phi))
-    p_hat_next = p_hat_k + dt * eta + half * w_d  # (15), w^ = w_d + eta
-    # (26): J w_e' = -b w_e + u + J C eta, exact ZOH
-    v = u + J * C * eta
+    eta_next = eta + dt_obs * (-C * eta + sgn * gain * _switch(sigma, phi))
+    p_hat_next = p_hat_k + dt_obs * eta + half * w_d  # (15), w^ = w_d + eta
+    # (26): J w_e' = -b w_e + u + J C eta, exact ZOH (the correction at the observer's rate)
+    v = u + advance * J * C * eta
     return p_hat_next, eta_next, p_e + gamma * w_e + delta * v, alpha * w_e + beta * v
 
 

@@ -18,6 +18,7 @@ from common.model.devices import Device, Disturbance, SimulatedDevice, Simulated
 from common.model.robots import Robot, make_robot
 from common.records import Pair
 from common.station.master import MasterParams
+from common.station.playout import PlayoutParams
 from common.station.slave import SlaveParams
 from common.units import NS_PER_S
 
@@ -91,8 +92,26 @@ def master_params(config: Config, delay_bound_s: tuple[float, float]) -> MasterP
         controller=controller_from_config(config, delay_bound_s, J_nom, b_nom),
         dob=dob_params(J_nom, b_nom, config.dob.cutoff_rad_s, config.run.dt_s),
         torque_limit_nm=config.master.torque_limit_nm,
-        period_ns=period_ns(config),
-        jitter_buffer_ns=round(config.receiver.jitter_buffer_s * NS_PER_S),
+        playout=playout_params(config),
+    )
+
+
+def playout_params(config: Config) -> PlayoutParams:
+    """Constants of both stations' playouts (``[receiver]``; the sender's period is ours)."""
+    r = config.receiver
+    p = period_ns(config)
+    return PlayoutParams(
+        period_ns=p,
+        adaptive=r.playout == "adaptive",
+        quantile=r.quantile,
+        window=max(1, round(r.window_s * NS_PER_S / p)),
+        margin_ns=round(r.margin_s * NS_PER_S),
+        max_rate=r.max_rate,
+        deadband_ns=round(r.deadband_s * NS_PER_S),
+        deadband_spread=r.deadband_spread,
+        max_added_ns=round(r.max_added_s * NS_PER_S),
+        reanchor_gap_ns=round(r.reanchor_gap_s * NS_PER_S),
+        prime_ns=round(r.prime_s * NS_PER_S),
     )
 
 
@@ -108,9 +127,24 @@ def slave_params(config: Config) -> SlaveParams:
         max_command_age_ns=round(s.max_command_age_s * 1e9),
         max_command_torque_nm=s.max_command_torque_nm,
         max_command_angle_rad=s.max_command_angle_rad,
-        period_ns=period_ns(config),
-        jitter_buffer_ns=round(config.receiver.jitter_buffer_s * NS_PER_S),
+        max_hold_reach_rad=s.max_hold_reach_rad,
+        playout=playout_params(config),
     )
+
+
+def run_duration_s(
+    config: Config, reference_s: float, delay_bound_s: tuple[float, float], override: float | None
+) -> float:
+    """How long a run lasts [s]: ``override``, else ``run.duration_s``.
+
+    0 means the reference plus one round trip of the delay bounds, so that the master's
+    final hold reaches the slave and its effect comes back before the end (the final error
+    is then that of the held position).
+    """
+    dur = override if override is not None else config.run.duration_s
+    if dur <= 0.0:
+        dur = reference_s + delay_bound_s[0] + delay_bound_s[1]
+    return dur
 
 
 def reference_from_config(

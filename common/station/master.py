@@ -11,8 +11,10 @@ master device's reading (joints, and the operator's force on the handle):
    foreign slave while the current one still reports) before it may touch the playout's
    timeline; a restarted slave starts a new timeline; the round trip of its echo is
    measured;
-2. the playout releases the feedback due now (:func:`master_receive`): the delayed slave
-   state ``p_d, w_d`` and the echo ``k_cmd`` of the command the slave was applying;
+2. the playout (:class:`common.station.playout.Playout`) moves to this period's position;
+   the blend of the feedback around it (:func:`master_receive`) gives the delayed slave
+   state ``p_d, w_d`` and the playout position ``k_cmd`` of the command the slave was
+   applying;
 3. :func:`master_step`: the method (the SMO prediction and the PD of eq. 37, or another
    method of :mod:`common.control.controllers`), then the master DOB (eq. 10);
 4. the command ``u(t)`` with seq ``k`` for the slave, the motor torque for the device,
@@ -31,10 +33,10 @@ import cython
 
 from common.control.controllers import ControlInput, Controller, ControllerState, ControlOutput
 from common.control.dob import DobParams, DobState, dob_init, dob_step
-from common.messages import NO_SEQ, Command, Feedback, MasterState
+from common.messages import DIRECTION_S2M, NO_SEQ, Command, Feedback, MasterState, PlayoutState
 from common.model.devices import DeviceReading
 from common.records import ZERO, Int, Pair
-from common.station.playout import MALFORMED, PlayoutBuffer, count_reason
+from common.station.playout import MALFORMED, Playout, PlayoutParams, count_reason
 
 # A feedback stream silent for this long may be replaced by another slave epoch. [ns]
 FEEDBACK_GONE_NS = 500_000_000
@@ -51,8 +53,7 @@ class MasterParams:
     controller: Controller
     dob: DobParams
     torque_limit_nm: float
-    period_ns: Int  # loop period [ns]
-    jitter_buffer_ns: Int  # the playout's buffer (PlayoutBuffer) [ns]
+    playout: PlayoutParams  # of the feedback
 
 
 @cython.dataclasses.dataclass
@@ -65,16 +66,16 @@ class MasterCoreState:
     dob: DobState
     # motor + sensed operator torque during the last period [N m]
     tau_total_prev: Pair
-    fb_seq: Int  # seq of the newest feedback accepted (-1: none)
+    fb_seq: Int  # seq of the feedback played (the blend's first, -1: none)
     fb_epoch: Int
-    p_d: Pair  # newest delayed slave position [rad]
-    w_d: Pair  # newest delayed slave velocity [rad/s]
-    fb_cmd_seq: Int  # echo carried by that feedback
+    p_d: Pair  # delayed slave position played [rad]
+    w_d: Pair  # delayed slave velocity played [rad/s]
+    fb_cmd_pos: float  # its echo: playout position of the command applied (-1: none)
     rejected: Int  # feedback messages rejected (malformed, stale or non-finite)
     reject_reasons: tuple  # (reason, count), first-seen order
     fb_time_ns: Int  # local time the newest feedback was accepted [ns]
     rtt_ns: Int  # newest measured round trip (-1: none yet) [ns]
-    playout: PlayoutBuffer  # the feedback playout (mutable, owned by this state)
+    playout: Playout  # the feedback playout (mutable, owned by this state)
     play_epoch: Int  # slave epoch of the playout's timeline (0: none yet)
 
 
@@ -94,6 +95,7 @@ class MasterPeriod:
     tau_motor: Pair  # motor torque for the device, held over the period [N m]
     command: Command  # to send to the slave
     log: MasterState  # to record
+    playout: PlayoutState  # to record
 
 
 def master_init(params: MasterParams, q0: Pair, epoch: int, dq0: Pair = ZERO) -> MasterCoreState:
@@ -109,12 +111,12 @@ def master_init(params: MasterParams, q0: Pair, epoch: int, dq0: Pair = ZERO) ->
         fb_epoch=0,
         p_d=q0,
         w_d=ZERO,
-        fb_cmd_seq=NO_SEQ,
+        fb_cmd_pos=-1.0,
         rejected=0,
         reject_reasons=(),
         fb_time_ns=0,
         rtt_ns=-1,
-        playout=PlayoutBuffer(params.period_ns, params.jitter_buffer_ns),
+        playout=Playout(params.playout),
         play_epoch=0,
     )
 
@@ -122,7 +124,7 @@ def master_init(params: MasterParams, q0: Pair, epoch: int, dq0: Pair = ZERO) ->
 def _rejected(s: MasterCoreState, reason: str) -> MasterCoreState:
     return MasterCoreState(
         s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, s.fb_seq, s.fb_epoch, s.p_d, s.w_d,
-        s.fb_cmd_seq, s.rejected + 1, count_reason(s.reject_reasons, reason), s.fb_time_ns,
+        s.fb_cmd_pos, s.rejected + 1, count_reason(s.reject_reasons, reason), s.fb_time_ns,
         s.rtt_ns, s.playout, s.play_epoch,
     )  # fmt: skip
 
@@ -130,7 +132,7 @@ def _rejected(s: MasterCoreState, reason: str) -> MasterCoreState:
 def _arrived(s: MasterCoreState, rtt_ns: Int, play_epoch: Int) -> MasterCoreState:
     return MasterCoreState(
         s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, s.fb_seq, s.fb_epoch, s.p_d, s.w_d,
-        s.fb_cmd_seq, s.rejected, s.reject_reasons, s.fb_time_ns, rtt_ns, s.playout, play_epoch,
+        s.fb_cmd_pos, s.rejected, s.reject_reasons, s.fb_time_ns, rtt_ns, s.playout, play_epoch,
     )  # fmt: skip
 
 
@@ -140,7 +142,6 @@ def check_feedback(state: MasterCoreState, fb: Feedback, t_ns: Int) -> str:
 
     Checked on arrival, before the playout, so that stale, replayed, non-finite or
     foreign messages cannot move the playout's timeline. Reasons: ``non-finite``,
-    ``not-newer`` (seq not above the newest accepted of the same slave epoch),
     ``foreign-epoch`` (another slave while the current one still reports: a new epoch is
     accepted only after ``FEEDBACK_GONE_NS`` without feedback, e.g. a restarted slave).
     """
@@ -152,56 +153,36 @@ def check_feedback(state: MasterCoreState, fb: Feedback, t_ns: Int) -> str:
     dq1: float = dq[1]
     if not (math.isfinite(q0) and math.isfinite(q1) and math.isfinite(dq0) and math.isfinite(dq1)):
         return "non-finite"
-    if fb.epoch == state.fb_epoch:
-        if fb.seq <= state.fb_seq:
-            return "not-newer"
-    elif state.fb_seq >= 0 and t_ns - state.fb_time_ns < FEEDBACK_GONE_NS:
+    alive = t_ns - state.fb_time_ns < FEEDBACK_GONE_NS
+    if fb.epoch != state.fb_epoch and state.fb_seq >= 0 and alive:
         return "foreign-epoch"
     return ""
 
 
 @cython.ccall
-def master_receive(state: MasterCoreState, fb: Feedback, t_ns: Int) -> tuple:
-    """Keep the newest valid feedback by sequence number (released by the playout).
+def master_receive(
+    state: MasterCoreState, a: Feedback, b: Feedback, frac: float, t_ns: Int
+) -> MasterCoreState:
+    """Play the feedback between ``a`` and the next received ``b`` (the playout's output).
 
-    A feedback from a new slave epoch (restarted slave) replaces the old stream. The echo
-    counts only if it names a command of this master's epoch.
-
-    Args:
-        state: current state.
-        fb: the feedback.
-        t_ns: local time. [ns]
-
-    Returns:
-        The new state and whether the feedback was accepted.
+    Position and velocity are blended, ``a + frac (b - a)``; so is the echo of the
+    command's playout position when both carry one of this master's epoch. A feedback
+    from a new slave epoch (restarted slave) replaces the old stream.
     """
-    reason = check_feedback(state, fb, t_ns)
-    if reason not in ("", "foreign-epoch"):
-        return _rejected(state, reason), False
-    echo = fb.cmd_seq if fb.cmd_epoch == state.epoch else NO_SEQ
-    q, dq = fb.q_rad, fb.dq_rad_s
+    g: float = frac
+    f: float = 1.0 - frac
+    echo: float = a.cmd_pos if a.cmd_epoch == state.epoch and a.cmd_seq >= 0 else -1.0
+    if g > 0.0 and echo >= 0.0 and b.cmd_epoch == state.epoch and b.cmd_seq >= 0:
+        echo = f * echo + g * b.cmd_pos
+    qa, qb = a.q_rad, b.q_rad
+    wa, wb = a.dq_rad_s, b.dq_rad_s
     s = state
-    return (
-        MasterCoreState(
-            s.k,
-            s.epoch,
-            s.ctrl,
-            s.dob,
-            s.tau_total_prev,
-            fb.seq,
-            fb.epoch,
-            (float(q[0]), float(q[1])),
-            (float(dq[0]), float(dq[1])),
-            echo,
-            s.rejected,
-            s.reject_reasons,
-            t_ns,
-            s.rtt_ns,
-            s.playout,
-            s.play_epoch,
-        ),  # fmt: skip
-        True,
-    )
+    return MasterCoreState(
+        s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, a.seq, a.epoch,
+        (f * qa[0] + g * qb[0], f * qa[1] + g * qb[1]),
+        (f * wa[0] + g * wb[0], f * wa[1] + g * wb[1]),
+        echo, s.rejected, s.reject_reasons, t_ns, s.rtt_ns, s.playout, s.play_epoch,
+    )  # fmt: skip
 
 
 @cython.ccall
@@ -211,6 +192,7 @@ def master_step(
     q_m: Pair,
     dq_m: Pair,
     tau_hand: Pair,
+    fb_advance: float = 1.0,
 ) -> tuple:
     """The method and the master DOB for one period.
 
@@ -220,6 +202,7 @@ def master_step(
         q_m: master joint position. [rad]
         dq_m: master joint velocity. [rad/s]
         tau_hand: measured operator torque on the master joints, J^T F_h. [N m]
+        fb_advance: how far the feedback playout moved this period [periods].
 
     Returns:
         The new state (``k`` incremented) and the :class:`MasterOutput`: command, motor
@@ -227,7 +210,9 @@ def master_step(
     """
     ctrl: Controller = params.controller
     out: ControlOutput
-    inp = ControlInput(state.k, q_m, dq_m, state.p_d, state.w_d, state.fb_cmd_seq, state.fb_seq)
+    inp = ControlInput(
+        state.k, q_m, dq_m, state.p_d, state.w_d, state.fb_cmd_pos, state.fb_seq, fb_advance
+    )
     ctrl_state, out = ctrl.step(state.ctrl, inp)
     dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_total_prev, dq_m)
     lim = params.torque_limit_nm
@@ -242,7 +227,7 @@ def master_step(
     new = MasterCoreState(
         s.k + 1, s.epoch, ctrl_state, dob_state,
         (tau_motor[0] + tau_hand[0], tau_motor[1] + tau_hand[1]), s.fb_seq, s.fb_epoch,
-        s.p_d, s.w_d, s.fb_cmd_seq, s.rejected, s.reject_reasons, s.fb_time_ns, s.rtt_ns,
+        s.p_d, s.w_d, s.fb_cmd_pos, s.rejected, s.reject_reasons, s.fb_time_ns, s.rtt_ns,
         s.playout, s.play_epoch,
     )  # fmt: skip
     return new, MasterOutput(out, tau_motor, tau_hat)
@@ -276,7 +261,7 @@ def master_period(
     fb: Feedback
     mo: MasterOutput
     c: ControlOutput
-    playout: PlayoutBuffer = state.playout
+    playout: Playout = state.playout
     for t_arr, fb in arrivals:
         reason = MALFORMED if fb is None else check_feedback(state, fb, t_ns)
         if reason:
@@ -291,13 +276,19 @@ def master_period(
             rtt_ns = t_arr - fb.cmd_stamp_ns
         state = _arrived(state, rtt_ns, play_epoch)
         # On the nominal tick grid: one feedback per period, no phase jitter.
-        playout.push(fb.seq, fb, t_ns)
-    due = playout.pop_due(t_ns)
-    if due is not None:
-        state, _ = master_receive(state, due, t_ns)
+        reason = playout.push(fb.seq, fb, t_ns)
+        if reason:
+            state = _rejected(state, reason)
+    before: float = playout.position
+    # Before the first feedback the slave is assumed at rest where it started (section V),
+    # a measurement whose time advances with the master's.
+    fb_advance: float = 1.0 if state.fb_seq < 0 else 0.0
+    if playout.advance(t_ns):
+        state = master_receive(state, playout.lower, playout.upper, playout.frac, t_ns)
+        fb_advance = playout.position - before if before >= 0.0 else 1.0
     q, dq = reading.q_rad, reading.dq_rad_s
     seq = state.k
-    state, mo = master_step(params, state, q, dq, reading.tau_ext_nm)
+    state, mo = master_step(params, state, q, dq, reading.tau_ext_nm, fb_advance)
     c = mo.control
     stamp_ns = t_ns + late_ns
     command = Command(stamp_ns, state.epoch, seq, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags)
@@ -320,4 +311,6 @@ def master_period(
         state.rtt_ns,
         state.rejected,
     )
-    return state, MasterPeriod(mo.tau_motor, command, log)
+    return state, MasterPeriod(
+        mo.tau_motor, command, log, playout.record(stamp_ns, seq, DIRECTION_S2M)
+    )

@@ -1,20 +1,79 @@
-"""Receiver playout: when each arriving message is handed to the station's law.
+r"""Receiver playout: which message (or blend of two) each station applies in each period.
 
-Both stations run one :class:`PlayoutBuffer` for the stream they receive (the slave for
-commands, the master for feedback), in the simulator and through the relay alike.
+Both stations run one :class:`Playout` for the stream they receive (the slave for commands,
+the master for feedback), in the simulator and through the relay alike. The predictor
+observer of the paper, the Smith-style correction and the CDOB all assume that the delay
+they compensate is the delay the messages actually see, constant between changes
+(section IV). A time-varying network delay time-warps the stream: applied on arrival,
+messages are skipped and repeated and the slave integrates a torque history the master's
+predictor never assumed. The playout turns the network's delay into a smoothly varying
+playout delay instead (``docs/playout.md``):
+
+* **Timeline without clock sync.** The *relative transit* of message ``seq`` received at
+  local time ``t`` is ``d = t - seq * P`` (``P`` the sender's period); it is the one-way
+  delay plus the unknown, constant offset between the hosts' clocks. The playout
+  releases position ``s`` at local time ``D + s * P``: ``D`` is the *playout offset*, and
+  ``D - d`` is the time a message waits beyond its arrival (its added delay).
+* **Start.** The first message starts the statistics. The first messages to arrive are the
+  fast ones, so the playout waits at least ``prime`` and at least 1.5 times the range of
+  transits seen so far (until the spread no longer grows with the wait), then starts at
+  its target (nothing has been played, so the offset may jump).
+* **Target from measured statistics.** ``D* = quantile_q(d over the last window) +
+  margin``, capped at ``min(d over the window) + max_added``: a late fraction of about
+  ``1 - q`` and no more waiting than that.
+* **Smooth changes.** ``D`` moves toward ``D*`` by at most ``max_rate * P`` per period:
+  the playout position advances by ``1 ± max_rate`` messages per period (time-stretching,
+  no wholesale skipping or repeating), and the station applies the linear blend of the two
+  messages around the fractional position. A step of the target by ``Δ`` takes
+  ``Δ / max_rate`` to complete.
+* **Single late or lost messages** do not move the target (one sample of a window): the
+  playout blends over the missing message (counted *interpolated*; the seq passed without
+  having arrived is *skipped*) and drops it if it arrives after its place was passed
+  (rejected as ``not-newer``, counted late).
+* **Gaps.** When nothing at or beyond the playout position has arrived (the delay jumped
+  up by more than the headroom, or the sender stopped), the playout holds its last
+  position (*repeated* periods, the hold time): the station keeps applying the last
+  message until its watchdog takes over. When messages resume after a gap of at least
+  ``reanchor_gap``, the playout *re-anchors* once: it continues from the first message
+  after the gap (none is skipped) with the headroom it had before (quantile minus median
+  of the window, plus the margin), so the new delay level starts with the usual late
+  fraction instead of a ratchet of small holds. Downward changes are never re-anchored:
+  the target follows once the window has forgotten the old level, and ``D`` descends at
+  ``max_rate``.
+
+Limits: a quantile over a window of ``window`` messages reacts to a sustained increase of
+the delay within ``(1 - q) * window`` messages, and to a decrease within ``q * window``
+(then ``Δ / max_rate``); a clock-rate difference between the hosts appears as a slow drift
+of ``d`` that the window tracks; delays above ``max_added`` beyond the fastest message of
+the window are capped (the excess is held, not waited for).
+
+``adaptive=False`` is the plain "newest message on arrival" policy (no playout delay, no
+blending), for comparison.
+
+A small mutable object like :class:`common.channel.models.DelayLine`, owned by the station
+state that holds it.
 """
 
 from __future__ import annotations
 
-from heapq import heappop, heappush
+import math
+from bisect import bisect_left, insort
+from collections import deque
 from typing import Any
 
 import cython
 
+from common.messages import PlayoutState
 from common.records import Int
 
 # Rejection reason of a received payload that does not decode.
 MALFORMED = "malformed"
+# Rejection reasons of the playout: the message's place was already passed (late, or
+# replayed), or the same seq is already held.
+NOT_NEWER = "not-newer"
+DUPLICATE = "duplicate"
+# The first release waits at least this many times the transit spread seen so far. [-]
+PRIME_SPREADS = 1.5
 
 
 def count_reason(reasons: tuple, reason: str) -> tuple:
@@ -27,79 +86,288 @@ def count_reason(reasons: tuple, reason: str) -> tuple:
     return (*out, (reason, 1))
 
 
+@cython.dataclasses.dataclass
+class PlayoutParams:
+    """Constants of a :class:`Playout` (``[receiver]`` of the configuration)."""
+
+    period_ns: Int  # the sender's period P [ns]
+    adaptive: bool  # False: newest message on arrival
+    quantile: float  # q of the target [-]
+    window: Int  # messages in the transit statistics [-]
+    margin_ns: Int  # added to the quantile [ns]
+    max_rate: float  # |dD/dt| limit, the time-stretch rate [-]
+    deadband_ns: Int  # the offset moves once the target is this far away ... [ns]
+    deadband_spread: float  # ... or this fraction of the window's spread, if more [-]
+    max_added_ns: Int  # cap of the target above the window's fastest message [ns]
+    reanchor_gap_ns: Int  # a gap at least this long ends with a re-anchor [ns]
+    prime_ns: Int  # statistics gathered before the first release [ns]
+
+
 @cython.cclass
-class PlayoutBuffer:
-    """Receiver-side delay regulator (jitter buffer), the receive policy of both stations.
+class Playout:
+    """Adaptive receiver playout (see the module docstring); one per received stream.
 
-    The paper's analysis assumes constant delays T1, T2 (section IV). A time-varying delay
-    time-warps the received streams: applying "the newest command on arrival" skips and
-    repeats commands, so the slave integrates a different torque history than the master's
-    predictor assumed, and the open-loop prediction drifts. The regulator releases message
-    ``seq`` at the local time ``base + seq * period + jitter_buffer``: each message is applied
-    once, in order, after a constant delay, whenever it arrives within the buffer. ``base``
-    (clock offset plus the delay of the anchoring message; no clock sync needed) is set by
-    the first arrival and re-anchored only when the delays change by more than the buffer:
-    a message later than its release time re-anchors on itself (it is released at once), and
-    one earlier than ``base - jitter_buffer`` does too (the network got faster). Between
-    re-anchors the delay is constant. ``jitter_buffer_ns = 0`` releases every message on
-    arrival, i.e. "keep the newest on arrival". The newest due message wins.
-
-    A small mutable object like :class:`common.channel.models.DelayLine`, owned by the
-    station state that holds it.
+    Call :meth:`push` for every message that passed the station's checks, in arrival
+    order, then :meth:`advance` once per period. After an advance, :attr:`lower` and
+    :attr:`upper` are the messages around :attr:`position` and :attr:`frac` the weight of
+    ``upper`` in the blend (0: ``lower`` itself).
     """
 
-    period_ns: Int
-    jitter_buffer_ns: Int
-    base_ns: Int | None
-    late: Int  # messages that arrived after their release time
-    reanchors: Int  # timeline changes after the first arrival
-    _heap: list
-    _pushed: Int  # items pushed so far: orders equal seqs (the items are not comparable)
+    params: PlayoutParams
+    started: bool  # a message arrived on this timeline
+    primed: bool  # the timeline exists (after prime_ns of statistics)
+    first_ns: Int  # arrival of the timeline's first message [ns]
+    offset_ns: float  # D [ns]
+    target_ns: float  # D* of the last advance [ns]
+    position: float  # s of the current output
+    lower_seq: Int  # seq of lower (-1: nothing applied yet)
+    lower: Any
+    upper: Any
+    frac: float
+    newest: Int  # highest seq pushed since the timeline started
+    scan: Int  # next seq the position will pass
+    gap_ns: Int  # duration of the current hold [ns]
+    headroom_ns: float  # quantile minus median plus margin when the hold began [ns]
+    moving: bool  # the offset is on its way to the target
+    _items: dict  # seq -> (message, arrival time [ns])
+    _fifo: Any  # relative transits in arrival order (deque)
+    _sorted: list  # the same, sorted
+    # counters (common.messages.PlayoutState fields)
+    received: Int
+    late: Int
+    duplicate: Int
+    released: Int
+    skipped: Int
+    repeated: Int
+    interpolated: Int
+    stretched: Int
+    reanchors: Int
+    added_ns_sum: float
 
-    def __init__(self, period_ns: int, jitter_buffer_ns: int) -> None:
-        self.period_ns = int(period_ns)
-        self.jitter_buffer_ns = int(jitter_buffer_ns)
-        self.base_ns = None
-        self.late = 0
+    def __init__(self, params: PlayoutParams) -> None:
+        self.params = params
+        self.received = self.late = self.duplicate = self.released = 0
+        self.skipped = self.repeated = self.interpolated = self.stretched = 0
         self.reanchors = 0
-        self._heap = []
-        self._pushed = 0
+        self.added_ns_sum = 0.0
+        self.reset()
 
     def reset(self) -> None:
-        """Forget the timeline (a new sender epoch)."""
-        self.base_ns = None
-        self._heap.clear()
+        """Forget the timeline and its statistics (a new sender epoch); counters stay."""
+        self.started = False
+        self.primed = False
+        self.first_ns = 0
+        self.offset_ns = 0.0
+        self.target_ns = 0.0
+        self.position = -1.0
+        self.lower_seq = -1
+        self.lower = None
+        self.upper = None
+        self.frac = 0.0
+        self.newest = -1
+        self.scan = 0
+        self.gap_ns = 0
+        self.headroom_ns = 0.0
+        self.moving = False
+        self._items = {}
+        self._fifo = deque()
+        self._sorted = []
 
     @cython.ccall
-    def push(self, seq: Int, item: Any, t_arrival_ns: Int) -> None:
-        """Hold ``item`` (sequence number ``seq``) that arrived at ``t_arrival_ns``."""
-        offset = t_arrival_ns - seq * self.period_ns
-        if self.base_ns is None:
-            self.base_ns = offset
-        elif offset > self.base_ns + self.jitter_buffer_ns:
-            self.late += 1
-            self.reanchors += 1
-            self.base_ns = offset - self.jitter_buffer_ns
-        elif offset < self.base_ns - self.jitter_buffer_ns:
-            self.reanchors += 1
-            self.base_ns = offset
-        heappush(self._heap, (seq, self._pushed, item))
-        self._pushed += 1
+    def record(self, stamp_ns: Int, seq: Int, direction: Int) -> PlayoutState:
+        """The playout's state and counters as a log record."""
+        return PlayoutState(
+            stamp_ns, seq, direction, self.position, self.offset_ns, self.target_ns,
+            self.received, self.late, self.duplicate, self.released, self.skipped,
+            self.repeated, self.interpolated, self.stretched, self.reanchors, self.gap_ns,
+            self.added_ns_sum,
+        )  # fmt: skip
 
     @cython.ccall
-    def pop_due(self, t_ns: Int) -> Any:
-        """The newest item due at ``t_ns`` (older due items are dropped), or None."""
-        heap = self._heap
-        out = None
-        if not heap:
-            return out
-        # base + seq * period + jitter_buffer <= t_ns (the release rule above), with the
-        # constant part moved to the right-hand side
-        latest = t_ns - self.base_ns - self.jitter_buffer_ns
-        period = self.period_ns
-        while heap and heap[0][0] * period <= latest:
-            out = heappop(heap)[2]
-        return out
+    def push(self, seq: Int, item: Any, t_arrival_ns: Int) -> str:
+        """Hold ``item`` (sequence number ``seq``) received at local time ``t_arrival_ns``.
+
+        Returns:
+            '' if held, else the rejection reason (``not-newer``: its place was already
+            passed; ``duplicate``: that seq is held already).
+        """
+        p = self.params
+        self.received += 1
+        d: float = t_arrival_ns - seq * p.period_ns
+        self._observe(d)
+        if not self.started:
+            self.started = True
+            self.first_ns = t_arrival_ns
+            self.offset_ns = d + p.margin_ns
+            self.target_ns = self.offset_ns
+            self.scan = seq
+        elif seq < self.scan:
+            if self.lower_seq >= 0:
+                self.late += 1
+                return NOT_NEWER
+            self.scan = seq  # nothing played yet: an earlier message still counts
+        if seq in self._items:
+            self.duplicate += 1
+            return DUPLICATE
+        self._items[seq] = (item, t_arrival_ns)
+        if seq > self.newest:
+            self.newest = seq
+        return ""
+
+    @cython.ccall
+    def _observe(self, d: float) -> None:
+        fifo = self._fifo
+        ordered = self._sorted
+        fifo.append(d)
+        insort(ordered, d)
+        if len(fifo) > self.params.window:
+            old = fifo.popleft()
+            del ordered[bisect_left(ordered, old)]
+
+    @cython.ccall
+    def _rank(self, q: float) -> float:
+        ordered = self._sorted
+        n: cython.Py_ssize_t = len(ordered)
+        i: cython.Py_ssize_t = int(q * (n - 1))
+        return ordered[i]
+
+    @cython.ccall
+    def advance(self, t_ns: Int) -> bool:
+        """Move the playout position to local time ``t_ns``.
+
+        Returns:
+            True if there is an output and it changed (a new position); False while
+            holding, or before the first message.
+        """
+        if not self.started:
+            return False
+        p = self.params
+        period: float = p.period_ns
+        if not p.adaptive:
+            return self._newest(t_ns)
+        target: float = self._rank(p.quantile) + p.margin_ns
+        cap: float = self._rank(0.0) + p.max_added_ns
+        if target > cap:
+            target = cap
+        self.target_ns = target
+        if not self.primed:
+            # Early arrivals are the fast messages: wait for the slow ones, i.e. until the
+            # spread seen so far no longer grows with the time waited.
+            waited: float = t_ns - self.first_ns
+            seen: float = self._rank(1.0) - self._rank(0.0)
+            if waited < p.prime_ns or waited < PRIME_SPREADS * seen:
+                return False
+            # Nothing played yet: the timeline starts at its target, no stretching.
+            self.primed = True
+            self.offset_ns = target
+        step: float = target - self.offset_ns
+        limit: float = p.max_rate * period
+        if not self.moving:
+            deadband: float = p.deadband_spread * (self._rank(p.quantile) - self._rank(0.5))
+            if deadband < p.deadband_ns:
+                deadband = p.deadband_ns
+            self.moving = abs(step) > deadband
+        if not self.moving:
+            step = 0.0
+        elif step > limit:
+            step = limit
+        elif step < -limit:
+            step = -limit
+        else:
+            self.moving = False  # arrives this period
+        if step != 0.0:
+            self.stretched += 1
+        offset: float = self.offset_ns + step
+        pos: float = (t_ns - offset) / period
+        if pos > self.newest:  # nothing to play beyond the newest message: hold there
+            pos = self.newest if self.newest > self.position else self.position
+            offset = t_ns - pos * period
+            if self.gap_ns == 0:  # the statistics still describe the delay before the hold
+                self.headroom_ns = self._rank(p.quantile) - self._rank(0.5) + p.margin_ns
+            self.gap_ns += p.period_ns
+        elif self.gap_ns > 0:  # messages resumed after a hold
+            if self.gap_ns >= p.reanchor_gap_ns:
+                # Re-anchor on the first message after the gap, with the headroom of the
+                # delay before it, and forget the statistics of that delay.
+                self.reanchors += 1
+                offset = self._restart_statistics(t_ns) + self.headroom_ns
+                self.moving = False
+                pos = (t_ns - offset) / period
+            self.gap_ns = 0
+        self.offset_ns = offset
+        if pos < self.position:  # waiting out a re-anchor's headroom
+            pos = self.position
+        return self._move(pos, t_ns)
+
+    @cython.ccall
+    def _restart_statistics(self, t_ns: Int) -> float:
+        """Keep only the messages held now (those after a gap); their smallest transit."""
+        self._fifo.clear()
+        del self._sorted[:]
+        period: float = self.params.period_ns
+        first: float = math.inf
+        for seq in sorted(self._items):
+            d: float = self._items[seq][1] - seq * period
+            self._observe(d)
+            if d < first:
+                first = d
+        return first
+
+    @cython.ccall
+    def _move(self, pos: float, t_ns: Int) -> bool:
+        """Pass the seqs up to ``pos`` and find the messages around it."""
+        items = self._items
+        last = math.floor(pos)
+        while self.scan <= last:
+            entry = items.pop(self.scan, None)
+            if entry is None:
+                if self.lower_seq >= 0:
+                    self.skipped += 1
+            else:
+                self.lower_seq = self.scan
+                self.lower = entry[0]
+                self.released += 1
+                self.added_ns_sum += t_ns - entry[1]
+            self.scan += 1
+        if self.lower_seq < 0:
+            return False
+        moved = pos > self.position
+        if not moved:
+            self.repeated += 1
+        self.position = pos
+        self.upper = self.lower
+        self.frac = 0.0
+        if pos > self.lower_seq:
+            seq = self.scan
+            while seq <= self.newest:
+                if seq in items:
+                    self.upper = items[seq][0]
+                    self.frac = (pos - self.lower_seq) / (seq - self.lower_seq)
+                    if seq - self.lower_seq > 1:
+                        self.interpolated += 1
+                    break
+                seq += 1
+        return moved
+
+    @cython.ccall
+    def _newest(self, t_ns: Int) -> bool:
+        """The plain policy: the newest message that arrived, on arrival."""
+        if self.newest < self.scan:
+            self.repeated += 1
+            return False
+        while self.scan < self.newest:
+            if self.scan in self._items:
+                del self._items[self.scan]
+            self.scan += 1
+        entry = self._items.pop(self.newest)
+        self.lower_seq = self.newest
+        self.lower = self.upper = entry[0]
+        self.frac = 0.0
+        self.position = self.newest
+        self.released += 1
+        self.added_ns_sum += t_ns - entry[1]
+        self.scan = self.newest + 1
+        return True
 
     def __len__(self) -> int:
-        return len(self._heap)
+        return len(self._items)

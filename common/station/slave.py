@@ -10,12 +10,15 @@ device's joint state:
 1. each arrival is validated on arrival (:func:`check_command`: non-finite, out of range,
    not newer, a foreign master, too old; rejections counted by reason) before it may touch
    the playout's timeline; a new master epoch starts a new timeline;
-2. the playout (:class:`common.station.playout.PlayoutBuffer`) releases the command due now,
-   which becomes the applied one (:func:`slave_apply`);
+2. the playout (:class:`common.station.playout.Playout`) moves to this period's position;
+   the blend of the commands around it (:func:`blend_commands`) becomes the applied one
+   (:func:`slave_apply`), with its fractional position echoed to the master;
 3. :func:`slave_step`: the generic slave law
    ``tau_ref = tau + kp (q_ref - q) + kd (dq_ref - dq)`` with the slave DOB (Lemma 1,
-   eq. 10) when the command asks for it, then the torque limit. A watchdog holds the
-   position (PD on the last position, DOB on) when no command was applied for
+   eq. 10) when the command asks for it, then the torque limit. The feed-forward
+   ``tau`` is scaled by how far the playout moved (0 while it holds: the slave coasts on
+   the last command's references and gains). A watchdog holds the position (PD on where
+   the joints would coast to, DOB on) when no new command was applied for
    ``watchdog_s``, and resumes when commands come back;
 4. the feedback (joint state, with the echo of the applied command, which lets the master
    measure round trips without clock sync) and the state to log.
@@ -23,23 +26,27 @@ device's joint state:
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Any
 
 import cython
 
 from common.control.controllers import FLAG_SLAVE_DOB, Gains
 from common.control.dob import DobParams, DobState, dob_init, dob_step
 from common.messages import (
+    DIRECTION_M2S,
     FEEDBACK_FLAG_TORQUE_LIMITED,
     FEEDBACK_FLAG_WATCHDOG_HOLD,
     NO_SEQ,
     Command,
     Feedback,
+    PlayoutState,
     SlaveState,
 )
 from common.model.devices import DeviceReading
 from common.records import ZERO, Int, Pair
-from common.station.playout import MALFORMED, PlayoutBuffer, count_reason
+from common.station.playout import MALFORMED, Playout, PlayoutParams, count_reason
 
 # Without a valid command for this many watchdog periods, the transit baseline resets. [-]
 REBASELINE_WATCHDOGS = 10
@@ -62,8 +69,8 @@ class SlaveParams:
     max_command_age_ns: Int
     max_command_torque_nm: float
     max_command_angle_rad: float
-    period_ns: Int  # loop period [ns]
-    jitter_buffer_ns: Int  # the playout's buffer (PlayoutBuffer) [ns]
+    max_hold_reach_rad: float  # bound of the watchdog hold's coasting reach [rad]
+    playout: PlayoutParams  # of the commands
 
 
 @cython.dataclasses.dataclass
@@ -74,8 +81,12 @@ class SlaveCoreState:
     epoch: Int  # this slave's run id (tells a restarted slave apart)
     dob: DobState
     tau_prev: Pair  # motor torque applied during the last period [N m]
-    cmd: Command | None  # newest applied command
-    cmd_received_ns: Int  # local time it was applied [ns]
+    cmd: Command | None  # the applied command (a blend of two, see blend_commands)
+    cmd_pos: float  # its playout position (-1: none yet)
+    # how far the playout moved in the last period [commands]: scales the feed-forward
+    # torque (0 while the playout holds)
+    cmd_rate: float
+    cmd_received_ns: Int  # local time the playout last moved to a new position [ns]
     holding: bool
     q_hold: Pair  # position held by the watchdog [rad]
     rejected: Int  # total rejected commands (malformed ones included)
@@ -83,7 +94,7 @@ class SlaveCoreState:
     # Smallest receive-time-minus-stamp seen for the current master epoch (clock offset
     # plus minimum delay; the hosts' clocks need not agree), None before the first. [ns]
     transit_min_ns: Int | None
-    playout: PlayoutBuffer  # the command playout (mutable, owned by this state)
+    playout: Playout  # the command playout (mutable, owned by this state)
     play_epoch: Int  # master epoch of the playout's timeline (0: none yet)
 
 
@@ -94,6 +105,7 @@ class SlaveOutput:
     tau: Pair  # motor torque to apply [N m]
     tau_dis_hat: Pair  # DOB estimate [N m]
     cmd_seq: Int  # seq of the command applied (-1 when holding)
+    cmd_pos: float  # its playout position (-1 when holding)
     cmd_stamp_ns: Int
     cmd_epoch: Int
     flags: Int  # FEEDBACK_FLAG_*
@@ -106,6 +118,7 @@ class SlavePeriod:
     tau: Pair  # motor torque for the device, held over the period [N m]
     feedback: Feedback  # to send to the master
     log: SlaveState  # to record
+    playout: PlayoutState  # to record
     new_rejections: tuple  # rejection reasons seen for the first time this period
 
 
@@ -118,13 +131,15 @@ def slave_init(params: SlaveParams, q0: Pair, epoch: int, dq0: Pair = ZERO) -> S
         dob=dob_init(params.dob, dq0),
         tau_prev=ZERO,
         cmd=None,
+        cmd_pos=-1.0,
+        cmd_rate=0.0,
         cmd_received_ns=0,
         holding=True,
         q_hold=q0,
         rejected=0,
         reject_reasons=(),
         transit_min_ns=None,
-        playout=PlayoutBuffer(params.period_ns, params.jitter_buffer_ns),
+        playout=Playout(params.playout),
         play_epoch=0,
     )
 
@@ -133,12 +148,12 @@ def slave_init(params: SlaveParams, q0: Pair, epoch: int, dq0: Pair = ZERO) -> S
 def check_command(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns: Int) -> str:
     """Why ``cmd`` must be rejected at local time ``t_ns``, or '' if it is valid.
 
-    Reasons: ``non-finite``, ``out-of-range``, ``not-newer`` (seq not above the newest
-    applied of the same master epoch), ``foreign-epoch`` (another master while the current
-    one is alive), ``too-old`` / ``from-future``: the command's transit time
+    Reasons: ``non-finite``, ``out-of-range``, ``foreign-epoch`` (another master while the
+    current one is alive), ``too-old`` / ``from-future``: the command's transit time
     ``t_ns - stamp_ns`` exceeds the smallest one seen from this master by more than
     ``max_command_age`` (resp. undercuts it by as much). Comparing transit times, not
-    stamps, makes the check independent of the offset between the two hosts' clocks.
+    stamps, makes the check independent of the offset between the two hosts' clocks. The
+    order of valid commands is the playout's business (``not-newer``, ``duplicate``).
     """
     v: float  # a C double when compiled
     # (Not a starred tuple of the fields: Cython 3.3 types its items as the fields' type.)
@@ -162,12 +177,8 @@ def check_command(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns
             if v < 0.0 or v > 1e4:
                 return "out-of-range"
     current = state.cmd
-    if current is not None:
-        if cmd.epoch == current.epoch:
-            if cmd.seq <= current.seq:
-                return "not-newer"
-        elif not state.holding:
-            return "foreign-epoch"
+    if current is not None and cmd.epoch != current.epoch and not state.holding:
+        return "foreign-epoch"
     transit_min = state.transit_min_ns
     if transit_min is not None and (current is None or cmd.epoch == current.epoch):
         age_ns = (t_ns - cmd.stamp_ns) - transit_min
@@ -178,20 +189,25 @@ def check_command(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns
     return ""
 
 
+def _replace(s: SlaveCoreState, **changes: Any) -> SlaveCoreState:
+    """``s`` with some fields changed (off the per-period path)."""
+    return dataclasses.replace(s, **changes)
+
+
 def _rejected(state: SlaveCoreState, reason: str) -> SlaveCoreState:
     s = state
     return SlaveCoreState(
-        s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_received_ns, s.holding, s.q_hold,
-        s.rejected + 1, count_reason(s.reject_reasons, reason), s.transit_min_ns, s.playout,
-        s.play_epoch,
+        s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns, s.holding,
+        s.q_hold, s.rejected + 1, count_reason(s.reject_reasons, reason), s.transit_min_ns,
+        s.playout, s.play_epoch,
     )  # fmt: skip
 
 
 def _with_transit(state: SlaveCoreState, transit_min_ns: Int | None) -> SlaveCoreState:
     s = state
     return SlaveCoreState(
-        s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_received_ns, s.holding, s.q_hold,
-        s.rejected, s.reject_reasons, transit_min_ns, s.playout, s.play_epoch,
+        s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns, s.holding,
+        s.q_hold, s.rejected, s.reject_reasons, transit_min_ns, s.playout, s.play_epoch,
     )  # fmt: skip
 
 
@@ -222,19 +238,68 @@ def slave_receive(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns
 
 
 @cython.ccall
-def slave_apply(state: SlaveCoreState, cmd: Command, t_ns: Int) -> SlaveCoreState:
-    """Make ``cmd`` (released by the playout at ``t_ns``) the applied command.
+def blend_commands(a: Command, b: Command, frac: float) -> Command:
+    """The command between ``a`` and the next received ``b``: ``a + frac (b - a)``.
 
-    Ignored if it is not newer than the applied one of the same epoch.
+    Torque, references and gains are blended linearly; seq, stamp, epoch and flags are
+    ``a``'s (the playout position says how far toward ``b``).
     """
-    cur = state.cmd
-    if cur is not None and cmd.epoch == cur.epoch and cmd.seq <= cur.seq:
-        return state
+    if frac == 0.0:
+        return a
+    g: float = frac
+    f: float = 1.0 - frac
+    t0, t1 = a.tau_nm, b.tau_nm
+    q0, q1 = a.q_ref_rad, b.q_ref_rad
+    w0, w1 = a.dq_ref_rad_s, b.dq_ref_rad_s
+    p0, p1 = a.kp_nm_per_rad, b.kp_nm_per_rad
+    d0, d1 = a.kd_nms_per_rad, b.kd_nms_per_rad
+    return Command(
+        a.stamp_ns,
+        a.epoch,
+        a.seq,
+        (f * t0[0] + g * t1[0], f * t0[1] + g * t1[1]),
+        (f * q0[0] + g * q1[0], f * q0[1] + g * q1[1]),
+        (f * w0[0] + g * w1[0], f * w0[1] + g * w1[1]),
+        (f * p0[0] + g * p1[0], f * p0[1] + g * p1[1]),
+        (f * d0[0] + g * d1[0], f * d0[1] + g * d1[1]),
+        a.flags,
+    )
+
+
+@cython.ccall
+def slave_apply(
+    state: SlaveCoreState, cmd: Command, pos: float, rate: float, t_ns: Int
+) -> SlaveCoreState:
+    """Make ``cmd`` (the playout's output at position ``pos``, at ``t_ns``) the applied one.
+
+    ``rate`` is how far the playout moved this period, in commands (0 while it holds).
+    """
     s = state
     return SlaveCoreState(
-        s.k, s.epoch, s.dob, s.tau_prev, cmd, t_ns, s.holding, s.q_hold, s.rejected,
-        s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch,
+        s.k, s.epoch, s.dob, s.tau_prev, cmd, pos, rate, t_ns, s.holding, s.q_hold,
+        s.rejected, s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch,
     )  # fmt: skip
+
+
+@cython.ccall
+def _coast_end(params: SlaveParams, q: Pair, dq: Pair) -> tuple:
+    """Where the joints would coast to on the nominal model: ``q + dq J/b``, bounded.
+
+    The watchdog holds there. A command stream that resumes after a hold then finds the
+    slave at the final position of its free motion, the state the master's open-loop
+    predictor carries forward (its free response is the same), so the hold leaves no
+    lasting offset. The reach is bounded by ``max_hold_reach_rad`` (and is the plain
+    position for an undamped model).
+    """
+    out = [0.0, 0.0]
+    d = params.dob
+    lim: float = params.max_hold_reach_rad
+    for i in (0, 1):
+        reach: float = 0.0
+        if d.b_nom[i] > 0.0:
+            reach = _clip(dq[i] * d.J_nom[i] / d.b_nom[i], lim)
+        out[i] = q[i] + reach
+    return (out[0], out[1])
 
 
 @cython.ccall
@@ -260,7 +325,7 @@ def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, d
         holding = False
     elif not fresh and not holding:
         holding = True
-        q_hold = (float(q[0]), float(q[1]))
+        q_hold = _coast_end(params, q, dq)
     flags = 0
     if holding:
         kp, kd = params.hold_gains
@@ -271,15 +336,20 @@ def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, d
         use_dob = True
         flags |= FEEDBACK_FLAG_WATCHDOG_HOLD
         echo = (NO_SEQ, 0, 0)
+        pos = -1.0
     else:
         tau, qr, dqr = cmd.tau_nm, cmd.q_ref_rad, cmd.dq_ref_rad_s
         kp, kd = cmd.kp_nm_per_rad, cmd.kd_nms_per_rad
+        # The feed-forward torque is a torque per command: scaled by the playout's rate,
+        # the slave receives the impulse the master sent whatever the playout does.
+        r: float = state.cmd_rate
         tau_ref = (
-            tau[0] + kp[0] * (qr[0] - q[0]) + kd[0] * (dqr[0] - dq[0]),
-            tau[1] + kp[1] * (qr[1] - q[1]) + kd[1] * (dqr[1] - dq[1]),
+            r * tau[0] + kp[0] * (qr[0] - q[0]) + kd[0] * (dqr[0] - dq[0]),
+            r * tau[1] + kp[1] * (qr[1] - q[1]) + kd[1] * (dqr[1] - dq[1]),
         )
         use_dob = bool(cmd.flags & FLAG_SLAVE_DOB)
         echo = (cmd.seq, cmd.stamp_ns, cmd.epoch)
+        pos = state.cmd_pos
     if use_dob:
         tau_ref = (tau_ref[0] + tau_hat[0], tau_ref[1] + tau_hat[1])
     lim = params.torque_limit_nm
@@ -288,10 +358,10 @@ def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, d
         flags |= FEEDBACK_FLAG_TORQUE_LIMITED
     s = state
     new = SlaveCoreState(
-        s.k + 1, s.epoch, dob_state, tau_out, cmd, s.cmd_received_ns, holding, q_hold,
-        s.rejected, s.reject_reasons, transit_min, s.playout, s.play_epoch,
+        s.k + 1, s.epoch, dob_state, tau_out, cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns,
+        holding, q_hold, s.rejected, s.reject_reasons, transit_min, s.playout, s.play_epoch,
     )  # fmt: skip
-    return new, SlaveOutput(tau_out, tau_hat, echo[0], echo[1], echo[2], flags)
+    return new, SlaveOutput(tau_out, tau_hat, echo[0], pos, echo[1], echo[2], flags)
 
 
 @cython.ccall
@@ -315,12 +385,12 @@ def slave_period(
         reading: the device's sensors at the start of the period.
 
     Returns:
-        The new state and the :class:`SlavePeriod` (torque, feedback, log record).
+        The new state and the :class:`SlavePeriod` (torque, feedback, log records).
     """
     # Typed locals: C field reads when compiled.
     cmd: Command
     out: SlaveOutput
-    playout: PlayoutBuffer
+    playout: Playout = state.playout
     n_reasons = len(state.reject_reasons)
     for t_arr, cmd in arrivals:
         if cmd is None:
@@ -331,19 +401,20 @@ def slave_period(
         state, reason = slave_receive(params, state, cmd, t_arr)
         if reason:
             continue
-        playout = state.playout
         if cmd.epoch != state.play_epoch:  # a (re)started master: new timeline
             playout.reset()
-            s = state
-            state = SlaveCoreState(
-                s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_received_ns, s.holding,
-                s.q_hold, s.rejected, s.reject_reasons, s.transit_min_ns, playout, cmd.epoch,
-            )  # fmt: skip
+            state = _replace(state, play_epoch=cmd.epoch)
         # On the nominal tick grid: one command per period, no phase jitter.
-        playout.push(cmd.seq, cmd, t_ns)
-    due = state.playout.pop_due(t_ns)
-    if due is not None:
-        state = slave_apply(state, due, t_ns)
+        reason = playout.push(cmd.seq, cmd, t_ns)
+        if reason:
+            state = _rejected(state, reason)
+    before: float = playout.position
+    if playout.advance(t_ns):
+        applied = blend_commands(playout.lower, playout.upper, playout.frac)
+        rate: float = playout.position - before if before >= 0.0 else 1.0
+        state = slave_apply(state, applied, playout.position, rate, t_ns)
+    elif state.cmd_rate != 0.0:  # holding: the last command without its feed-forward
+        state = _replace(state, cmd_rate=0.0)
     q, dq = reading.q_rad, reading.dq_rad_s
     seq = state.k
     state, out = slave_step(params, state, t_ns, q, dq)
@@ -355,9 +426,11 @@ def slave_period(
         out.cmd_seq,
         out.cmd_stamp_ns,
         out.cmd_epoch,
+        out.cmd_pos,
         q,
         dq,
         out.tau,
+        out.tau_dis_hat,
         out.flags,
     )
     log = SlaveState(
@@ -369,6 +442,7 @@ def slave_period(
         out.tau,
         out.tau_dis_hat,
         out.cmd_seq,
+        out.cmd_pos,
         stamp_ns - out.cmd_stamp_ns if out.cmd_seq >= 0 else -1,
         late_ns,
         out.flags,
@@ -377,4 +451,6 @@ def slave_period(
     new_reasons = ()
     if len(state.reject_reasons) > n_reasons:
         new_reasons = tuple([item[0] for item in state.reject_reasons[n_reasons:]])
-    return state, SlavePeriod(out.tau, feedback, log, new_reasons)
+    return state, SlavePeriod(
+        out.tau, feedback, log, playout.record(stamp_ns, seq, DIRECTION_M2S), new_reasons
+    )

@@ -24,7 +24,7 @@ from common.channel.spec import format_spec, profile_from_dict
 from common.messages import Command, Feedback, MasterState, MessageError, RelayRecord, SlaveState
 from common.metrics import delay_stats, json_safe
 from common.sim import DIVERGED_RAD
-from common.station.build import device_robot, reference_from_config
+from common.station.build import device_robot, reference_from_config, run_duration_s
 from plumbing.logread import decode_record
 from tools.replay.reading import (
     NS_PER_S,
@@ -112,7 +112,7 @@ def collect(
             timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_m.add((msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m))
         elif isinstance(msg, SlaveState):
-            collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_seq)
+            collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_pos)
             timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_s.add((msg.stamp_ns, *msg.q_rad, *msg.x_m))
             last_slave = msg
@@ -148,11 +148,12 @@ def collect(
     }
 
 
-def sim_diverged(config: Any, n_slave: int, last: Any, last_master: Any) -> bool:
+def sim_diverged(
+    config: Any, bounds: tuple[float, float], n_slave: int, last: Any, last_master: Any
+) -> bool:
     """Whether a simulator log stopped early (``common.sim`` ``DIVERGED_RAD``)."""
-    dur = config.run.duration_s
-    if dur <= 0.0:
-        dur = reference_from_config(config, device_robot(config, "master")).duration_s
+    reference_s = reference_from_config(config, device_robot(config, "master")).duration_s
+    dur = run_duration_s(config, reference_s, bounds, None)
     n = int(round(dur / config.run.dt_s))
     if n_slave < n:
         return True
@@ -167,12 +168,18 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
     config = acc["config"]
     collector: an.TrackingCollector = acc["collector"]
     profiles = profiles_of(logs)
+    prof_objs = {}
+    for d in ("m2s", "s2m"):
+        if d in profiles:
+            with contextlib.suppress(Exception):
+                prof_objs[d] = profile_from_dict(profiles[d])
     finished = True
-    if acc["sim"] and config is not None and not collector.streaming:
+    if acc["sim"] and config is not None and not collector.streaming and len(prof_objs) == 2:
         a = collector.arrays()
         last_m = a["q_m"][len(a["q_s"]) - 1] if len(a["q_s"]) else None
         last_s = a["q_s"][-1] if len(a["q_s"]) else None
-        finished = not sim_diverged(config, len(a["q_s"]), last_s, last_m)
+        bounds = (delay_upper_bound_s(prof_objs["m2s"]), delay_upper_bound_s(prof_objs["s2m"]))
+        finished = not sim_diverged(config, bounds, len(a["q_s"]), last_s, last_m)
     summary: dict[str, Any] = collector.result(finished)
     wall = None
     for lf in logs:
@@ -187,11 +194,7 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
             reference=config.run.reference,
             seed=config.run.seed,
         )
-    prof_objs = {}
     for d in ("m2s", "s2m"):
-        if d in profiles:
-            with contextlib.suppress(Exception):
-                prof_objs[d] = profile_from_dict(profiles[d])
         summary[f"delay_{d}"] = format_spec(prof_objs[d]) if d in prof_objs else None
     if acc["sim"]:
         summary["realtime_factor"] = summary["sim_duration_s"] / wall if wall else None
