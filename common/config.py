@@ -265,7 +265,7 @@ class ReceiverConfig:
     # A hold (no message to play) at least this long ends with a re-anchor. [s]
     reanchor_gap_s: float = 0.02
     # Transit statistics gathered before the first message is played. [s]
-    prime_s: float = 0.1
+    prime_s: float = 0.05
 
     def __post_init__(self) -> None:
         if self.playout not in PLAYOUTS:

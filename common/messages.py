@@ -431,8 +431,12 @@ class PlayoutState(Message):
     stretched: UInt64
     # Holds that ended with a re-anchor.
     reanchors: UInt64
+    # Rejected: seq that does not fit its arrival time.
+    implausible: UInt64
     # Duration of the current hold, 0 if playing [ns].
     gap_ns: Int64
+    # Quantile minus median of the transit window: the jitter headroom [ns].
+    spread_ns: Float64
     # Sum over released messages of release minus arrival time [ns].
     added_ns_sum: Float64
 

@@ -151,7 +151,7 @@ def test_declarations_follow_the_sources():
     assert "    cdef readonly bint holding" in slave
     assert "    cdef readonly object k" in slave  # Int stays a Python int
     # ccall functions: cpdef, compiled classes typed, cimported across modules
-    assert "from common.messages cimport Command, Feedback, SlaveState" in slave
+    assert "from common.messages cimport Command, Feedback, PlayoutState, SlaveState" in slave
     assert "cpdef tuple slave_period(SlaveParams params, SlaveCoreState state," in slave
     robots = texts["common.model.robots"]
     assert "cpdef (double, double) position_floats(self, double q1, double q2)" in robots

@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from common.config import Config, resolve
-from common.control.controllers import make_controller
+from common.control.controllers import ControlInput, make_controller
 from common.control.dob import dob_init, dob_params, dob_step
 from common.control.smo import sliding_variable, smo_init, smo_params, smo_step, zoh_coefficients
 from common.errors import UserError
 from common.messages import Command
 from common.model.robots import make_robot
 from common.station.build import device_robot, nominal_model, slave_params
-from common.station.playout import PlayoutBuffer
 from common.station.slave import (
+    blend_commands,
     check_command,
     slave_apply,
     slave_init,
@@ -76,7 +76,7 @@ def _run_joint(robot_kind, use_dob, steps=3000, disturbance=(0.0, 0.0), sine=(0.
         cmd = Command(k * DT_NS, 1, k, u, (0, 0), (0, 0), (0, 0), (0, 0), int(use_dob))
         state, reason = slave_receive(sp, state, cmd, k * DT_NS)
         assert reason == ""
-        state = slave_apply(state, cmd, k * DT_NS)
+        state = slave_apply(state, cmd, float(k), 1.0, k * DT_NS)
         state, out = slave_step(sp, state, k * DT_NS, tuple(q), tuple(dq))
         d = np.array(disturbance)
         if k >= warm:
@@ -125,8 +125,8 @@ def test_dob_estimates_constant_disturbance_exactly():
 # ----------------------------------------------------------------------------- Lemma 2
 
 
-def _lemma2(switching_sign, steps=8000, T1=0.3, T2=0.2):
-    J, b = (0.01, 0.01), (0.05, 0.05)
+def _lemma2(switching_sign, steps=8000, T1=0.3, T2=0.2, b=(0.05, 0.05)):
+    J = (0.01, 0.01)
     params = smo_params(J, b, 20.0, (0.02, 0.02), 0.05, DT, switching_sign)
     n1, n2 = round(T1 / DT), round(T2 / DT)
     co = [zoh_coefficients(J[i], b[i], DT) for i in (0, 1)]
@@ -164,6 +164,103 @@ def test_lemma2_smo_predicts_velocity_t_plus_T1():
     err = np.abs(w_e[k] - w[k + n1])
     assert err[:100].max() > 0.1  # started wrong
     assert err[-1000:].max() < 1e-4  # omega_e(t) -> omega(t + T1), eq. (36)
+
+
+@pytest.mark.parametrize("b_over_j", [5.0, 0.5, 0.0])
+def test_lemma2_prediction_error_decays_only_at_the_plants_own_rate(b_over_j):
+    """What Lemma 2 really rests on: once the sliding mode has reached sigma = 0 (eta = 0),
+    the prediction error obeys J de/dt = -b e, so it decays at the plant's b/J, not at a
+    rate the observer sets. Undamped (b = 0) it never decays: eq. (36) needs damping, or
+    an observer started right (the stations start it at rest on the first measurement),
+    or a measured correction (smo-dc)."""
+    J = 0.01
+    w_e, w, n1, _ = _lemma2(+1, steps=6000, b=(b_over_j * J, b_over_j * J))
+    k = np.arange(len(w_e) - n1)
+    err = w_e[k, 0] - w[k + n1, 0]
+    t1, t2 = 600, 1000  # after the sliding mode settled
+    expected = math.exp(-b_over_j * (t2 - t1) * DT)
+    assert abs(err[t1]) > 1e-3
+    assert err[t2] / err[t1] == pytest.approx(expected, rel=0.05, abs=1e-6)
+
+
+def _loop(method, b, w0_slave, steps=8000, n1=300, n2=200):
+    """One nominal 2-joint slave behind constant delays, master held at rest by PD: the
+    slave starts with a velocity the master does not know. Returns |q_m - q_s| over time."""
+    J = (0.01, 0.01)
+    ctrl = make_controller(
+        method, J_nom=J, b_nom=b, dt_s=DT, omega_n_rad_s=15.0, zeta=1.0, delay_bound_s=(0.3, 0.2)
+    )
+    co = [zoh_coefficients(J[i], b[i], DT) for i in (0, 1)]
+    st = ctrl.init((0.0, 0.0))
+    p, w = [0.0, 0.0], list(w0_slave)
+    hist_p, hist_w, u_hist, err = [], [], [], []
+    for k in range(steps):
+        hist_p.append(tuple(p))
+        hist_w.append(tuple(w))
+        j = k - n2  # the feedback sampled at period j, when command j - n1 was applied
+        p_d, w_d = (hist_p[j], hist_w[j]) if j >= 0 else ((0.0, 0.0), (0.0, 0.0))
+        pos = float(j - n1) if j - n1 >= 0 else -1.0
+        inp = ControlInput(k, (0.0, 0.0), (0.0, 0.0), p_d, w_d, pos, j if j >= 0 else -1, 1.0)
+        st, out = ctrl.step(st, inp)
+        u_hist.append(out.tau)
+        u = u_hist[k - n1] if k >= n1 else (0.0, 0.0)
+        for i in (0, 1):
+            a, be, g, d = co[i]
+            p[i] = p[i] + g * w[i] + d * u[i]
+            w[i] = a * w[i] + be * u[i]
+        err.append(max(abs(p[0]), abs(p[1])))
+    return np.array(err)
+
+
+def test_smo_dc_removes_an_unknown_initial_velocity_on_an_undamped_plant():
+    """The paper's smo cannot see the slave's unknown initial velocity on an undamped plant
+    (its prediction never converges, the slave drifts away); smo-dc measures the mismatch
+    and carries it forward, so the slave comes back to the master."""
+    b, w0 = (0.0, 0.0), (0.02, -0.01)
+    smo = _loop("smo", b, w0)
+    dc = _loop("smo-dc", b, w0)
+    assert smo[-1] > 0.1
+    assert smo[-1] > smo[4000]  # drifting, 20 mrad/s for 8 s
+    assert dc[-1] < 1e-4
+    assert dc.max() < 0.05
+
+
+def test_cdob_residual_is_the_network_disturbance_exactly():
+    """On the exact nominal plant behind a constant delay the CDOB's residual is
+    u(t) - u(t - T_rt), the network disturbance of its definition, so its estimate of the
+    slave, x_d + P_n d_net, equals the undelayed response once the filter has converged."""
+    J, b = (0.01, 0.02), (0.005, 0.0)
+    n1, n2 = 120, 80
+    ctrl = make_controller(
+        "cdob", J_nom=J, b_nom=b, dt_s=DT, omega_n_rad_s=10.0, zeta=1.0,
+        delay_bound_s=(0.12, 0.08), cdob_cutoff_rad_s=2000.0,
+    )  # fmt: skip
+    co = [zoh_coefficients(J[i], b[i], DT) for i in (0, 1)]
+    st = ctrl.init((0.0, 0.0))
+    p, w = [0.0, 0.0], [0.0, 0.0]
+    ideal_p, ideal_w = [0.0, 0.0], [0.0, 0.0]
+    hist, u_hist, est_err = [], [], []
+    for k in range(4000):
+        hist.append((tuple(p), tuple(w)))
+        j = k - n2
+        p_d, w_d = hist[j] if j >= 0 else ((0.0, 0.0), (0.0, 0.0))
+        t = k * DT
+        q_m = (0.2 * math.sin(2 * math.pi * 0.5 * t), 0.1 * math.sin(2 * math.pi * 0.3 * t))
+        inp = ControlInput(k, q_m, (0.0, 0.0), p_d, w_d, -1.0, j if j >= 0 else -1, 1.0)
+        st, out = ctrl.step(st, inp)
+        # the undelayed response to this period's u, from the ideal state before it
+        est_err.append(max(abs(out.p_est[i] - ideal_p[i]) for i in (0, 1)))
+        u_hist.append(out.tau)
+        u = u_hist[k - n1] if k >= n1 else (0.0, 0.0)
+        for i in (0, 1):
+            a, be, g, d = co[i]
+            p[i], w[i] = p[i] + g * w[i] + d * u[i], a * w[i] + be * u[i]
+            ideal_p[i] = ideal_p[i] + g * ideal_w[i] + d * out.tau[i]
+            ideal_w[i] = a * ideal_w[i] + be * out.tau[i]
+    est_err = np.array(est_err)
+    motion = 0.2
+    # the low-pass of the exact residual lags by 1/g_c: its error is that lag's, tiny
+    assert est_err[1000:].max() < 2e-3 * motion
 
 
 def test_printed_sign_of_eq25_diverges():
@@ -222,12 +319,11 @@ def test_slave_rejects_bad_commands_and_counts_them():
     st = slave_init(sp, (0.6, 2.5), 1)
     st, r = slave_receive(sp, st, _cmd(5), 5 * DT_NS)
     assert r == ""
-    st = slave_apply(st, _cmd(5), 5 * DT_NS)
+    st = slave_apply(st, _cmd(5), 5.0, 1.0, 5 * DT_NS)
     st, _ = slave_step(sp, st, 5 * DT_NS, (0.6, 2.5), (0.0, 0.0))
     cases = [
         (_cmd(6, tau=(math.nan, 0.0)), "non-finite"),
         (_cmd(7, tau=(1e9, 0.0)), "out-of-range"),
-        (_cmd(4), "not-newer"),
         (_cmd(9, epoch=2), "foreign-epoch"),
         (_cmd(10, stamp=-(10**10)), "too-old"),
     ]
@@ -241,7 +337,7 @@ def test_slave_rejects_bad_commands_and_counts_them():
 def test_watchdog_holds_and_resumes():
     sp = slave_params(Config())
     st = slave_init(sp, (0.6, 2.5), 1)
-    st = slave_apply(st, _cmd(0), 0)
+    st = slave_apply(st, _cmd(0), 0.0, 1.0, 0)
     st, out = slave_step(sp, st, 0, (0.6, 2.5), (0, 0))
     assert not st.holding
     assert out.cmd_seq == 0
@@ -251,32 +347,23 @@ def test_watchdog_holds_and_resumes():
     assert out.cmd_seq == -1
     assert out.flags & 1
     assert st.q_hold == (0.61, 2.5)
-    st = slave_apply(st, _cmd(1000), t)
+    st = slave_apply(st, _cmd(1000), 1000.0, 1.0, t)
     st, out = slave_step(sp, st, t + DT_NS, (0.61, 2.5), (0, 0))
     assert not st.holding
     assert out.cmd_seq == 1000
 
 
-def test_playout_buffer_releases_in_order_after_constant_delay():
-    buf = PlayoutBuffer(DT_NS, 100 * DT_NS)
-    rng = np.random.default_rng(0)
-    arrivals = [(s, s * DT_NS + int(rng.normal(50e6, 5e6))) for s in range(2000)]
-    arrivals.sort(key=lambda a: a[1])
-    released = []
-    i = 0
-    for t in range(0, 2500 * DT_NS, DT_NS):
-        while i < len(arrivals) and arrivals[i][1] <= t:
-            buf.push(arrivals[i][0], arrivals[i][0], arrivals[i][1])
-            i += 1
-        item = buf.pop_due(t)
-        if item is not None:
-            released.append((item, t))
-    seqs = [s for s, _ in released]
-    assert seqs == sorted(seqs)
-    assert len(seqs) == 2000
-    lags = {t - s * DT_NS for s, t in released}
-    assert len(lags) == 1  # constant delay
-    assert buf.late == 0
+def test_blend_commands_is_linear_between_two_commands():
+    a = Command(5, 1, 7, (1.0, -2.0), (0.1, 0.2), (0.0, 1.0), (10.0, 20.0), (1.0, 2.0), 1)
+    b = Command(6, 1, 9, (3.0, 2.0), (0.3, 0.0), (2.0, -1.0), (30.0, 0.0), (3.0, 0.0), 0)
+    assert blend_commands(a, b, 0.0) is a
+    m = blend_commands(a, b, 0.25)
+    assert (m.seq, m.stamp_ns, m.epoch, m.flags) == (7, 5, 1, 1)  # a's identity
+    assert m.tau_nm == pytest.approx((1.5, -1.0))
+    assert m.q_ref_rad == pytest.approx((0.15, 0.15))
+    assert m.dq_ref_rad_s == pytest.approx((0.5, 0.5))
+    assert m.kp_nm_per_rad == pytest.approx((15.0, 15.0))
+    assert m.kd_nms_per_rad == pytest.approx((1.5, 1.5))
 
 
 def test_robot_for_controller_defaults_is_pantograph():
@@ -294,20 +381,8 @@ def test_command_age_is_independent_of_the_clock_offset_between_hosts():
         cmd = _cmd(seq, stamp=seq * DT_NS + offset)
         st, reason = slave_receive(sp, st, cmd, t)
         assert reason == ""
-        st = slave_apply(st, cmd, t)
+        st = slave_apply(st, cmd, float(seq), 1.0, t)
     late = _cmd(60, stamp=60 * DT_NS + offset)
     t_late = 60 * DT_NS + 500 * DT_NS + sp.max_command_age_ns + DT_NS
     assert check_command(sp, st, late, t_late) == "too-old"
     assert check_command(sp, st, late, 60 * DT_NS + 600 * DT_NS) == ""
-
-
-def test_playout_buffer_takes_the_same_seq_twice():
-    """A replayed or duplicated message (same seq) is held beside the first, not compared."""
-    buf = PlayoutBuffer(DT_NS, 10 * DT_NS)
-    first, a, b = _cmd(3), _cmd(5), _cmd(5, tau=(1.0, 0.0))
-    buf.push(3, first, 3 * DT_NS)
-    buf.push(5, a, 3 * DT_NS)  # heap: seq 3, seq 5 (second item)
-    assert buf.pop_due(3 * DT_NS + 10 * DT_NS) is first  # seq 5 still waits (1 item left)
-    buf.push(5, b, 13 * DT_NS)  # same seq as the waiting one, pushed as the second item
-    assert buf.pop_due(40 * DT_NS) is b  # the newest of the due ones
-    assert len(buf) == 0

@@ -1,11 +1,11 @@
 """Hostile payloads at the stations' receive paths: property sweeps over seeded generators.
 
 The pipeline under test is the one the stations run per received sample: CDR decode
-(``MessageError`` = counted as malformed), then ``slave_receive`` / ``check_command`` for
-commands and ``master_receive`` for feedback, and the whole period
-(``slave_period``) on the arrivals. Properties: nothing but ``MessageError``
-escapes a decoder, nothing escapes the cores, every rejection is counted exactly once, an
-accepted message is finite, in range, newer than the last and fresh.
+(``MessageError`` = counted as malformed), then the periods (``slave_period``,
+``master_period``): the on-arrival checks (``check_command``, ``check_feedback``) and the
+playout's order checks. Properties: nothing but ``MessageError`` escapes a decoder,
+nothing escapes the cores, every rejection is counted exactly once, an accepted message is
+finite, in range, fresh, and its seq fits its arrival time.
 """
 
 from __future__ import annotations
@@ -30,19 +30,22 @@ from common.messages import (
 )
 from common.model.devices import DeviceReading
 from common.station.build import master_params, slave_params
-from common.station.master import master_init, master_receive
+from common.station.master import master_init, master_period
 from common.station.slave import (
     MALFORMED,
     check_command,
-    slave_apply,
     slave_init,
     slave_period,
-    slave_receive,
 )
+
+READING = DeviceReading((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0),
+                        (math.nan, math.nan), (math.nan, math.nan))  # fmt: skip
 
 SEEDS = range(8)
 N = 400
-REASONS = {"non-finite", "out-of-range", "not-newer", "foreign-epoch", "too-old", "from-future"}
+GATE_REASONS = {"non-finite", "out-of-range", "foreign-epoch", "too-old", "from-future"}
+PLAYOUT_REASONS = {"not-newer", "duplicate", "implausible-seq"}
+REASONS = GATE_REASONS | PLAYOUT_REASONS
 T0 = 10_000_000_000_000  # local receive clock [ns]
 SPECIAL = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e30, 5e-324, -0.0, 0.0, 1.0])
 MESSAGE_TYPES = (Command, Feedback, MasterState, SlaveState, RelayRecord)
@@ -184,8 +187,20 @@ def test_encode_rejects_out_of_range_fields():
 # --------------------------------------------------------------------------- slave
 
 
+def _new_reason(before: tuple, after: tuple) -> str:
+    """The reason counted between two ``reject_reasons`` snapshots ('' if none)."""
+    old = dict(before)
+    new = [r for r, n in after if n > old.get(r, 0)]
+    assert len(new) <= 1
+    return new[0] if new else ""
+
+
 def run_slave(sp, payloads, t_ns_of):
-    """The slave station's receive path; returns (state, malformed, accepted, reasons)."""
+    """The slave station's receive path, one arrival per period.
+
+    Returns (state, malformed, accepted, reasons); ``accepted`` holds (state before,
+    command, arrival time).
+    """
     state = slave_init(sp, (0.0, 0.0), 1)
     malformed = 0
     accepted = []
@@ -196,21 +211,22 @@ def run_slave(sp, payloads, t_ns_of):
         if cmd is None:
             malformed += 1
             continue
-        ac = cmd
         before = state
-        expected = check_command(sp, before, ac, t)
-        state, reason = slave_receive(sp, state, ac, t)
-        assert reason == expected
+        gate = check_command(sp, before, cmd, t)
+        state, out = slave_period(sp, state, t, 0, [(t, cmd)], READING)
+        reason = _new_reason(before.reject_reasons, state.reject_reasons)
+        assert all(math.isfinite(v) for v in out.tau)
+        if gate:
+            assert reason == gate
+        else:
+            assert reason in {"", *PLAYOUT_REASONS}
         if reason:
             assert reason in REASONS
             assert state.rejected == before.rejected + 1
             reasons[reason] = reasons.get(reason, 0) + 1
             continue
         assert state.rejected == before.rejected
-        accepted.append((before, ac, t))
-        # the station hands the command to the playout buffer, then slave_apply; applying at
-        # once is the strictest case for the "not-newer" check
-        state = slave_apply(state, ac, t)
+        accepted.append((before, cmd, t))
     return state, malformed, accepted, reasons
 
 
@@ -256,7 +272,9 @@ def test_slave_counts_every_hostile_command(sp, seed):
     assert reasons, "the generator should produce rejections"
 
 
-def test_slave_replay_and_reorder_are_rejected(sp):
+def test_slave_replay_and_reorder_are_judged_by_the_playout(sp):
+    """Reordered commands are fine until their place is passed; a duplicate of a held seq
+    and a replay of a played one are rejected; a forged far-away seq too."""
     base = dict(
         epoch=5,
         tau_nm=(0.0, 0.0),
@@ -269,13 +287,26 @@ def test_slave_replay_and_reorder_are_rejected(sp):
     seqs = [1, 2, 3, 3, 2, 10, 4, 11]
     payloads = [Command(stamp_ns=T0, seq=s, **base).encode() for s in seqs]
     state, malformed, accepted, reasons = run_slave(sp, payloads, lambda i: T0)
-    assert [ac.seq for _, ac, _ in accepted] == [1, 2, 3, 10, 11]
-    assert reasons == {"not-newer": 3}
+    assert [ac.seq for _, ac, _ in accepted] == [1, 2, 3, 10, 4, 11]
+    assert reasons == {"duplicate": 2}
     assert malformed == 0
     stale = Command(stamp_ns=T0 - sp.max_command_age_ns - 1, seq=12, **base)
     future = Command(stamp_ns=T0 + sp.max_command_age_ns + 1, seq=13, **base)
     assert check_command(sp, state, stale, T0) == "too-old"
     assert check_command(sp, state, future, T0) == "from-future"
+    # once the playout has passed seq 2, a replay of it is late
+    for k in range(1, 400):
+        t = T0 + k * 1_000_000
+        cmd = Command(stamp_ns=t, seq=11 + k, **base)
+        state, _ = slave_period(sp, state, t, 0, [(t, cmd)], READING)
+    t = T0 + 400 * 1_000_000
+    before = state.reject_reasons
+    replay = Command(stamp_ns=t, seq=2, **base)
+    forged = Command(stamp_ns=t, seq=2**63, **base)
+    state, _ = slave_period(sp, state, t, 0, [(t, replay), (t, forged)], READING)
+    assert dict(state.reject_reasons)["not-newer"] == dict(before).get("not-newer", 0) + 1
+    assert dict(state.reject_reasons)["implausible-seq"] == 1
+    assert state.cmd_pos < 500
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -283,8 +314,7 @@ def test_slave_period_counts_every_hostile_arrival(sp, seed):
     """The whole period, as the station runs it: malformed, rejected and played out."""
     rng = np.random.default_rng([seed, 4])
     state = slave_init(sp, (0.0, 0.0), 1)
-    reading = DeviceReading((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0),
-                            (math.nan, math.nan), (math.nan, math.nan))  # fmt: skip
+    reading = READING
     n_malformed = n_arrivals = 0
     last_seq = 0
     first_seen: list[str] = []
@@ -316,10 +346,13 @@ def test_slave_period_counts_every_hostile_arrival(sp, seed):
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_master_counts_every_hostile_feedback(mp, seed):
+    """The master's period on hostile feedback: every arrival is played or counted once,
+    and what is played is finite."""
     rng = np.random.default_rng([seed, 3])
     state = master_init(mp, (0.0, 0.0), 1)
     malformed = accepted = 0
-    for _ in range(N):
+    for k in range(N):
+        t = T0 + k * 1_000_000
         if rng.random() < 0.4:
             data = hostile_bytes(rng, Feedback)
         else:
@@ -331,9 +364,11 @@ def test_master_counts_every_hostile_feedback(mp, seed):
                 cmd_seq=int(rng.integers(-1, 1 << 40)),
                 cmd_stamp_ns=int(rng.integers(-(1 << 63), 1 << 63)),
                 cmd_epoch=int(rng.integers(0, 1 << 63)),
+                cmd_pos=float(rng.choice([math.nan, -1.0, 1e300, float(rng.integers(0, N))])),
                 q_rad=vec(rng, 1.0),
                 dq_rad_s=vec(rng, 5.0),
                 tau_nm=vec(rng, 2.0),
+                tau_dis_hat_nm=vec(rng, 2.0),
                 flags=int(rng.integers(0, 1 << 63)),
             )
             data = fb.encode()
@@ -342,14 +377,13 @@ def test_master_counts_every_hostile_feedback(mp, seed):
             malformed += 1
             continue
         before = state
-        state, ok = master_receive(state, fb, 0)
-        if ok:
+        state, out = master_period(mp, state, t, 0, [(t, fb)], READING)
+        assert all(math.isfinite(v) for v in (*state.p_d, *state.w_d, *out.tau_motor))
+        if state.rejected == before.rejected:
             accepted += 1
-            assert state.rejected == before.rejected
-            assert all(math.isfinite(v) for v in (*state.p_d, *state.w_d))
-            assert fb.epoch != before.fb_epoch or fb.seq > before.fb_seq
         else:
             assert state.rejected == before.rejected + 1
+            assert _new_reason(before.reject_reasons, state.reject_reasons) in REASONS
     assert malformed + accepted + state.rejected == N
     assert state.rejected > 0
 

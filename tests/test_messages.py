@@ -17,6 +17,7 @@ from common.messages import (
     Feedback,
     MasterState,
     MessageError,
+    PlayoutState,
     RelayRecord,
     SlaveState,
     by_schema_name,
@@ -155,6 +156,7 @@ def test_extremes_and_non_finite_are_decoded_not_judged(cls):
         values[name] = {
             "int64": -(2**63),
             "uint64": 2**64 - 1,
+            "float64": math.nan,
             "float64[2]": (math.nan, -math.inf),
         }[ros2]
     msg = cls(**values)
@@ -164,6 +166,8 @@ def test_extremes_and_non_finite_are_decoded_not_judged(cls):
         if ros2 == "float64[2]":
             assert math.isnan(getattr(out, name)[0])
             assert getattr(out, name)[1] == -math.inf
+        elif ros2 == "float64":
+            assert math.isnan(getattr(out, name))
         else:
             assert getattr(out, name) == values[name]
 
@@ -283,6 +287,8 @@ def test_topic_table():
         "teleop/lab1/s2m/delivered": Feedback,
         "teleop/lab1/master/state": MasterState,
         "teleop/lab1/slave/state": SlaveState,
+        "teleop/lab1/master/playout": PlayoutState,
+        "teleop/lab1/slave/playout": PlayoutState,
         "teleop/lab1/relay/m2s": RelayRecord,
         "teleop/lab1/relay/s2m": RelayRecord,
     }

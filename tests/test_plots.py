@@ -53,13 +53,14 @@ def _row(result: SimResult) -> dict[str, object]:
     }
 
 
-def test_plot_run_writes_four_pngs(smo_run: SimResult, tmp_path: Path) -> None:
+def test_plot_run_writes_five_pngs(smo_run: SimResult, tmp_path: Path) -> None:
     paths = plot_run(smo_run, tmp_path / "out", prefix="smo_")
     assert [p.name for p in paths] == [
         "smo_path.png",
         "smo_joints.png",
         "smo_errors.png",
         "smo_delays.png",
+        "smo_playout.png",
     ]
     _assert_pngs(paths)
 

@@ -59,11 +59,64 @@ def test_cdob_reported(paper_runs):
 
 
 def test_drift_correction_removes_mismatch_offset_and_friction_bias():
+    """The README's model-mismatch figures: smo-dc ends within 0.5 mrad of the held master
+    (Coulomb friction leaves a dither of a few 0.1 mrad), smo farther."""
     dc = _summary("smo-dc", MISMATCH)
     smo = _summary("smo", MISMATCH)
-    assert dc["final_error_rad"] < 1e-4
-    # smo's figure on the same case is reported next to it (README); it is worse
+    assert dc["final_error_rad"] < 0.5e-3
+    assert dc["delay_aligned_rms_rad"] < 10e-3
     assert smo["final_error_rad"] > dc["final_error_rad"]
+
+
+def test_paper_case_playout_waits_about_three_sigma_and_cdob_is_fair(paper_runs):
+    """N(0.5 s, 25 ms): the playout adds at most 3 sigma each way; the CDOB with its exact
+    residual tracks at least as well as 1.5 times the SMO."""
+    smo = paper_runs["smo"]
+    for d in ("m2s", "s2m"):
+        assert 0.05 < smo["added_delay_s"][d] <= 0.075
+        assert smo["playout"][d]["late_fraction"] < 0.01
+        assert smo["playout"][d]["reanchors"] == 0
+    assert paper_runs["cdob"]["delay_aligned_rms_rad"] <= 1.5 * smo["delay_aligned_rms_rad"]
+    assert smo["delay_aligned_rms_rad"] < 0.5e-3  # the paper's case, 0.46 mrad
+
+
+def test_a_delay_step_up_reanchors_once_and_smo_dc_recovers():
+    """0.2 s -> 1.0 s both ways 4 s into "number 5", in the middle of the motion: one hold
+    and one re-anchor per direction, nothing skipped after the start; smo-dc back on the
+    master within a round trip, the paper's smo without a lasting offset."""
+    dc = _summary("smo-dc", delay="step:0.2,1.0,4", seed=3)
+    smo = _summary("smo", delay="step:0.2,1.0,4", seed=3)
+    for d in ("m2s", "s2m"):
+        assert dc["playout"][d]["reanchors"] == 1
+        assert 0.8 <= dc["playout"][d]["hold_s"] < 0.9
+    assert dc["stable"]
+    assert smo["stable"]
+    assert dc["delay_aligned_rms_rad"] < 10e-3
+    assert dc["final_error_rad"] < 1e-3
+    assert smo["final_error_rad"] < 5e-3
+
+
+def test_a_delay_step_down_is_absorbed_smoothly():
+    """1.0 s -> 0.2 s: no hold, no re-anchor; the playout delay descends at the stretch
+    rate, and every method stays on the master."""
+    runs = {m: _summary(m, delay="step:1.0,0.2,6", seed=3) for m in ("smo", "smo-dc", "cdob")}
+    for r in runs.values():
+        assert r["stable"]
+        for d in ("m2s", "s2m"):
+            assert r["playout"][d]["reanchors"] == 0
+            assert r["playout"][d]["repeated"] < 50  # the stream's end only
+    assert runs["smo-dc"]["delay_aligned_rms_rad"] < 10e-3
+    assert runs["smo-dc"]["final_error_rad"] < 1e-3
+
+
+def test_heavy_jitter_is_played_out_not_skipped():
+    """N(0.8 s, 0.1 s): about 0.3 % late, no re-anchor, the paper's accuracy."""
+    smo = _summary("smo", delay="gaussian:0.8,0.1", seed=3)
+    assert smo["stable"]
+    assert smo["delay_aligned_rms_rad"] < 1e-3
+    for d in ("m2s", "s2m"):
+        assert smo["playout"][d]["late_fraction"] < 0.01
+        assert smo["playout"][d]["reanchors"] == 0
 
 
 def test_same_seed_same_summary_and_bytes(tmp_path):
@@ -150,18 +203,33 @@ def test_summary_keys_and_plots(tmp_path):
         "path_error_rms_m",
         "prediction_rms_rad",
         "effort_rms_nm",
+        "hold_s",
+        "final_aligned_error_rad",
         "stable",
         "sim_duration_s",
         "wall_s",
+        "added_delay_s",
+        "playout",
     ):
         assert key in s
     assert isinstance(s["stable"], bool)
     assert s["sim_duration_s"] == pytest.approx(3.0)
+    assert set(s["added_delay_s"]) == {"m2s", "s2m"}
+    for d in ("m2s", "s2m"):
+        assert {
+            "late_fraction",
+            "skipped",
+            "repeated",
+            "interpolated",
+            "reanchors",
+            "hold_s",
+        } <= set(s["playout"][d])
     assert sorted(p.name for p in out.iterdir()) == [
         "delays.png",
         "errors.png",
         "joints.png",
         "path.png",
+        "playout.png",
     ]
 
 

@@ -118,8 +118,10 @@ def plot_run(result: SimResult, out_dir: Path, prefix: str = "") -> list[Path]:
 
     Files (each name preceded by ``prefix``): ``path.png`` (handle paths, master solid,
     slave dashed, reference dotted, equal axes), ``joints.png`` (joint angles versus time),
-    ``errors.png`` (``q_m[cmd_pos] - q_s`` and ``p_est[cmd_pos] - q_s`` versus time) and
-    ``delays.png`` (histograms of the drawn one-way delays, lost messages left out).
+    ``errors.png`` (``q_m[cmd_pos] - q_s`` and ``p_est[cmd_pos] - q_s`` versus time),
+    ``delays.png`` (histograms of the drawn one-way delays, lost messages left out) and
+    ``playout.png`` (each receiver's playout delay and its target over time, on the drawn
+    delays).
 
     Args:
         result: a finished run (from :func:`common.sim.run`).
@@ -136,7 +138,53 @@ def plot_run(result: SimResult, out_dir: Path, prefix: str = "") -> list[Path]:
         _save(_joints_figure(result, title), out_dir / f"{prefix}joints.png"),
         _save(_errors_figure(result, title), out_dir / f"{prefix}errors.png"),
         _save(_delays_figure(result, title), out_dir / f"{prefix}delays.png"),
+        _save(_playout_figure(result, title), out_dir / f"{prefix}playout.png"),
     ]
+
+
+def draw_playout(
+    ax: Axes,
+    t_s: np.ndarray,
+    offset_ns: np.ndarray,
+    target_ns: np.ndarray,
+    label: str,
+    drawn: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
+    """One receiver's playout: its delay ``D`` and target ``D*`` over time [ms].
+
+    ``drawn`` (send time [s], one-way delay [ns]) adds the messages' delays as dots.
+    """
+    if drawn is not None and len(drawn[0]):
+        ax.plot(drawn[0], drawn[1] / 1e6, ".", ms=1.0, color="0.7", label="message delays")
+    played = offset_ns != 0.0
+    if not played.any():
+        _note(ax, "nothing received")
+    else:
+        ax.plot(t_s[played], target_ns[played] / 1e6, ":", color="k", lw=1.0, label="target")
+        ax.plot(t_s[played], offset_ns[played] / 1e6, "-", color=MASTER_COLOR, lw=1.4,
+                label="playout delay")  # fmt: skip
+        ax.legend(loc="best", fontsize="small")
+    ax.set_ylabel(f"{label} [ms]", fontsize="small")
+    ax.grid(True, alpha=0.3)
+
+
+def _playout_figure(result: SimResult, title: str) -> Figure:
+    log = result.log
+    n = _n_valid(result)
+    t = log.t_s[:n]
+    fig = _figure(8.0, 5.5)
+    axes = fig.subplots(2, 1, sharex=True)
+    rows = (
+        (log.slave, log.m2s_delay_ns, "m2s (slave)"),
+        (log.master, log.s2m_delay_ns, "s2m (master)"),
+    )
+    for ax, (cols, drawn, label) in zip(axes, rows, strict=True):
+        sent = drawn[:n] >= 0
+        draw_playout(ax, t, cols.playout_offset_ns[:n], cols.playout_target_ns[:n], label,
+                     (t[sent], drawn[:n][sent]))  # fmt: skip
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"Receiver playout delay\n{title}", fontsize="medium")
+    return fig
 
 
 def _path_figure(result: SimResult, title: str) -> Figure:
@@ -395,7 +443,7 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
         out: Directory to write into.
 
     Returns:
-        ``path.png``, ``joints.png``, ``delays.png`` in ``out``.
+        ``path.png``, ``joints.png``, ``delays.png``, ``playout.png`` in ``out``.
     """
     title = (
         f"{summary.get('robot')}, {summary.get('method')}, delay "
@@ -502,4 +550,15 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
             ax.grid(True, alpha=0.3)
     fig.suptitle(f"Realized one-way delays (sent -> delivered, by seq)\n{title}", fontsize="medium")
     paths.append(_save(fig, out / "delays.png"))
+
+    fig = _figure(8.0, 5.5)
+    axes = fig.subplots(2, 1, sharex=True)
+    for ax, d, label in zip(axes, ("m2s", "s2m"), ("m2s (slave)", "s2m (master)"), strict=True):
+        rows = np.asarray(acc["plot_playout"][d].rows, dtype=float).reshape(-1, 3)
+        draw_playout(ax, (rows[:, 0] - t0) / NS_PER_S, rows[:, 1], rows[:, 2], label)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(
+        f"Receiver playout delay (receiver clock minus sender clock)\n{title}", fontsize="medium"
+    )
+    paths.append(_save(fig, out / "playout.png"))
     return paths

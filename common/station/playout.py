@@ -15,9 +15,11 @@ playout delay instead (``docs/playout.md``):
   releases position ``s`` at local time ``D + s * P``: ``D`` is the *playout offset*, and
   ``D - d`` is the time a message waits beyond its arrival (its added delay).
 * **Start.** The first message starts the statistics. The first messages to arrive are the
-  fast ones, so the playout waits at least ``prime`` and at least 1.5 times the range of
-  transits seen so far (until the spread no longer grows with the wait), then starts at
-  its target (nothing has been played, so the offset may jump).
+  fast ones, so the playout waits at least ``prime``, for at least ``prime`` worth of
+  messages (not just the fast tail) and at least 1.5 times the range of transits seen so
+  far (until the spread no longer grows with the wait), then starts at
+  its target (nothing has been played, so the offset may jump); messages already older
+  than its first position are skipped.
 * **Target from measured statistics.** ``D* = quantile_q(d over the last window) +
   margin``, capped at ``min(d over the window) + max_added``: a late fraction of about
   ``1 - q`` and no more waiting than that.
@@ -69,9 +71,12 @@ from common.records import Int
 # Rejection reason of a received payload that does not decode.
 MALFORMED = "malformed"
 # Rejection reasons of the playout: the message's place was already passed (late, or
-# replayed), or the same seq is already held.
+# replayed), or the same seq is already held ...
 NOT_NEWER = "not-newer"
 DUPLICATE = "duplicate"
+# ... or its seq does not fit its arrival time: its relative transit is farther than
+# max_added from the window's median (a forged or foreign seq; it would move the timeline).
+IMPLAUSIBLE = "implausible-seq"
 # The first release waits at least this many times the transit spread seen so far. [-]
 PRIME_SPREADS = 1.5
 
@@ -142,13 +147,15 @@ class Playout:
     interpolated: Int
     stretched: Int
     reanchors: Int
+    implausible: Int
     added_ns_sum: float
+    _implausible_run: Int  # implausible messages in a row
 
     def __init__(self, params: PlayoutParams) -> None:
         self.params = params
         self.received = self.late = self.duplicate = self.released = 0
         self.skipped = self.repeated = self.interpolated = self.stretched = 0
-        self.reanchors = 0
+        self.reanchors = self.implausible = self._implausible_run = 0
         self.added_ns_sum = 0.0
         self.reset()
 
@@ -179,9 +186,16 @@ class Playout:
         return PlayoutState(
             stamp_ns, seq, direction, self.position, self.offset_ns, self.target_ns,
             self.received, self.late, self.duplicate, self.released, self.skipped,
-            self.repeated, self.interpolated, self.stretched, self.reanchors, self.gap_ns,
-            self.added_ns_sum,
+            self.repeated, self.interpolated, self.stretched, self.reanchors,
+            self.implausible, self.gap_ns, self._spread(), self.added_ns_sum,
         )  # fmt: skip
+
+    @cython.ccall
+    def _spread(self) -> float:
+        """Quantile minus median of the window: the jitter the offset makes room for."""
+        if not self._sorted:
+            return 0.0
+        return self._rank(self.params.quantile) - self._rank(0.5)
 
     @cython.ccall
     def push(self, seq: Int, item: Any, t_arrival_ns: Int) -> str:
@@ -189,11 +203,21 @@ class Playout:
 
         Returns:
             '' if held, else the rejection reason (``not-newer``: its place was already
-            passed; ``duplicate``: that seq is held already).
+            passed; ``duplicate``: that seq is held already; ``implausible-seq``: its seq
+            does not fit its arrival time). Half a window of implausible messages in a row
+            means the stream itself moved (e.g. a sender whose first message was forged):
+            the timeline restarts on them.
         """
         p = self.params
         self.received += 1
         d: float = t_arrival_ns - seq * p.period_ns
+        if self.started and abs(d - self._rank(0.5)) > p.max_added_ns:
+            self.implausible += 1
+            self._implausible_run += 1
+            if self._implausible_run < p.window // 2:
+                return IMPLAUSIBLE
+            self.reset()
+        self._implausible_run = 0
         self._observe(d)
         if not self.started:
             self.started = True
@@ -201,11 +225,12 @@ class Playout:
             self.offset_ns = d + p.margin_ns
             self.target_ns = self.offset_ns
             self.scan = seq
+            self.primed = not p.adaptive  # the plain policy needs no statistics
         elif seq < self.scan:
-            if self.lower_seq >= 0:
+            if self.primed:
                 self.late += 1
                 return NOT_NEWER
-            self.scan = seq  # nothing played yet: an earlier message still counts
+            self.scan = seq  # the timeline has not started: an earlier message counts
         if seq in self._items:
             self.duplicate += 1
             return DUPLICATE
@@ -255,11 +280,19 @@ class Playout:
             # spread seen so far no longer grows with the time waited.
             waited: float = t_ns - self.first_ns
             seen: float = self._rank(1.0) - self._rank(0.0)
-            if waited < p.prime_ns or waited < PRIME_SPREADS * seen:
+            enough: bool = len(self._sorted) * p.period_ns >= p.prime_ns  # not just a tail
+            if waited < p.prime_ns or not enough or waited < PRIME_SPREADS * seen:
                 return False
-            # Nothing played yet: the timeline starts at its target, no stretching.
+            # Nothing played yet: the timeline starts at its target, no stretching; what is
+            # already older than its first position is skipped, not played in a burst.
             self.primed = True
             self.offset_ns = target
+            start: Int = math.floor((t_ns - target) / period)
+            if start > self.scan:
+                for seq in [seq for seq in self._items if seq < start]:
+                    del self._items[seq]
+                self.skipped += start - self.scan
+                self.scan = start
         step: float = target - self.offset_ns
         limit: float = p.max_rate * period
         if not self.moving:
@@ -285,7 +318,7 @@ class Playout:
             if self.gap_ns == 0:  # the statistics still describe the delay before the hold
                 self.headroom_ns = self._rank(p.quantile) - self._rank(0.5) + p.margin_ns
             self.gap_ns += p.period_ns
-        elif self.gap_ns > 0:  # messages resumed after a hold
+        elif self.gap_ns > 0 and self._items:  # messages resumed after a hold
             if self.gap_ns >= p.reanchor_gap_ns:
                 # Re-anchor on the first message after the gap, with the headroom of the
                 # delay before it, and forget the statistics of that delay.
@@ -321,8 +354,7 @@ class Playout:
         while self.scan <= last:
             entry = items.pop(self.scan, None)
             if entry is None:
-                if self.lower_seq >= 0:
-                    self.skipped += 1
+                self.skipped += 1
             else:
                 self.lower_seq = self.scan
                 self.lower = entry[0]

@@ -21,8 +21,17 @@ from tqdm import tqdm
 from common import analysis as an
 from common.channel.models import delay_upper_bound_s
 from common.channel.spec import format_spec, profile_from_dict
-from common.messages import Command, Feedback, MasterState, MessageError, RelayRecord, SlaveState
-from common.metrics import delay_stats, json_safe
+from common.messages import (
+    DIRECTION_M2S,
+    Command,
+    Feedback,
+    MasterState,
+    MessageError,
+    PlayoutState,
+    RelayRecord,
+    SlaveState,
+)
+from common.metrics import delay_stats, json_safe, playout_keys, playout_summary
 from common.sim import DIVERGED_RAD
 from common.station.build import device_robot, reference_from_config, run_duration_s
 from plumbing.logread import decode_record
@@ -71,6 +80,8 @@ def collect(
     period_ns = round(dt_s * NS_PER_S)
     timing = {"master": an.LoopAccumulator(period_ns), "slave": an.LoopAccumulator(period_ns)}
     plot_m, plot_s = _Plot(), _Plot()
+    plot_playout = {"m2s": _Plot(), "s2m": _Plot()}
+    last_playout: dict[str, Any] = {"m2s": None, "s2m": None}
     last_slave: Any = None
     pair = pair_of(logs)
     bar = tqdm(
@@ -116,6 +127,10 @@ def collect(
             timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_s.add((msg.stamp_ns, *msg.q_rad, *msg.x_m))
             last_slave = msg
+        elif isinstance(msg, PlayoutState):
+            d = "m2s" if msg.direction == DIRECTION_M2S else "s2m"
+            last_playout[d] = msg
+            plot_playout[d].add((msg.stamp_ns, msg.offset_ns, msg.target_ns))
         elif isinstance(msg, RelayRecord):
             d = "m2s" if msg.direction == 0 else "s2m"
             if d not in relay:
@@ -140,6 +155,8 @@ def collect(
         "timing": timing,
         "plot_m": plot_m,
         "plot_s": plot_s,
+        "plot_playout": plot_playout,
+        "last_playout": last_playout,
         "last_slave": last_slave,
         "messages": n,
         "undecodable": undecodable,
@@ -218,6 +235,11 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
             entry["configured"]["bound_s"] = delay_upper_bound_s(prof_objs[d])
         realized[d] = entry
     summary["realized_delay"] = realized
+    period_s = config.run.dt_s if config is not None else 1e-3
+    last = acc["last_playout"]
+    summary.update(
+        playout_keys(playout_summary(last["m2s"], period_s), playout_summary(last["s2m"], period_s))
+    )
     relay = {}
     for d, accs in acc["relay"].items():
         if accs["realized"].count:
