@@ -19,6 +19,8 @@ def sample(cls, rng):
     for name, ros2 in spec_of(cls).fields:
         if ros2 == "float64[2]":
             values[name] = tuple(float(x) for x in rng.normal(size=2))
+        elif ros2 == "float64":
+            values[name] = float(rng.normal())
         else:
             values[name] = int(rng.integers(0, 2**62))
     return cls(**values)

@@ -54,7 +54,7 @@ def write_log(path: Path, messages: int) -> float:
                 w(ch["fd"], t, fbs[(i - lag) % ring])
             j = i - lag - 1
             w(ch["ss"], t, SlaveState(t, i, q, q, q, q, q, j, 0, 0, 0, 0).encode())
-            fb = Feedback(t, 1, i, j, 0, 1, q, q, q, 0).encode()
+            fb = Feedback(t, 1, i, j, 0, 1, float(j), q, q, q, q, 0).encode()
             w(ch["fs"], t, fb)
             c = Command(t, 1, i, q, q, q, q, q, 0).encode()
             w(ch["cs"], t, c)

@@ -38,7 +38,8 @@ import zenoh
 from common.channel.models import DEFAULT_SPEC, delay_upper_bound_s
 from common.channel.spec import format_spec
 from common.config import METHODS, REFERENCES, Config, to_dict
-from common.messages import Command, Feedback, MasterState, keys, validate_pair
+from common.messages import Command, Feedback, MasterState, PlayoutState, keys, validate_pair
+from common.metrics import playout_summary
 from common.station.build import (
     device_robot,
     master_params,
@@ -169,10 +170,14 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         },
     }
     channels = Channels(
-        (k.s2m_delivered, Feedback), (k.m2s_sent, Command), (k.master_state, MasterState)
+        (k.s2m_delivered, Feedback),
+        (k.m2s_sent, Command),
+        (k.master_state, MasterState),
+        (k.master_playout, PlayoutState),
     )
     station = Station(NAME, args, conf, channels, period_ns(config), metadata)
     state = None
+    playout = None
     rc = 0
     try:
         if not station.connect():
@@ -201,14 +206,21 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
         state = master_init(mp, device.read().q_rad, epoch)
 
         def step(t_ns: int, late_ns: int, arrivals: list, reading: Any) -> tuple:
-            nonlocal state
+            nonlocal state, playout
             state, out = master_period(mp, state, t_ns, late_ns, arrivals, reading)
-            return out.tau_motor, out.command, out.log
+            playout = out.playout
+            return out.tau_motor, out.command, out.log, out.playout
 
         station.run(step, device, n)
     finally:
         rejections = dict(state.reject_reasons) if state is not None else {}
-        station.close({"commands": station.periods, "rejections": rejections})
+        station.close(
+            {
+                "commands": station.periods,
+                "rejections": rejections,
+                "playout": playout_summary(playout, dt),
+            }
+        )
         detail = ", ".join(f"{r}={k}" for r, k in rejections.items()) or "none"
         print(
             f"{NAME}: sent {station.periods} of {n} commands, rejected feedback "
@@ -216,6 +228,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
             flush=True,
         )
         print(station.recorder_line("commands", "states", "feedback"), flush=True)
+        print(station.playout_line("s2m", playout, dt), flush=True)
     return rc
 
 

@@ -31,6 +31,7 @@ from typing import Any
 import zenoh
 
 from common.errors import UserError
+from common.metrics import playout_summary
 from common.model.devices import Device, DeviceReading
 from common.records import Pair
 from plumbing.cliargs import UserErrorParser, positive_float
@@ -55,8 +56,9 @@ from plumbing.zenoh_io import (
 RECORDER_BATCH = 8
 DEFAULT_DEVICE = "common.station.build:simulated_device"
 
-#: ``step(t_ns, late_ns, arrivals, reading) -> (torque, message to send, state to log)``.
-PeriodStep = Callable[[int, int, list, DeviceReading], tuple[Pair, Any, Any]]
+#: ``step(t_ns, late_ns, arrivals, reading) -> (torque, message to send, state to log,
+#: playout state to log)``.
+PeriodStep = Callable[[int, int, list, DeviceReading], tuple[Pair, Any, Any, Any]]
 
 
 def station_parser(name: str, description: str) -> UserErrorParser:
@@ -183,6 +185,7 @@ class Channels:
     receive: tuple[str, type]
     send: tuple[str, type]
     state: tuple[str, type]
+    playout: tuple[str, type]
 
 
 class Station:
@@ -216,6 +219,7 @@ class Station:
         self.ch_rx = self.rec.register(*channels.receive)
         self.ch_tx = self.rec.register(*channels.send)
         self.ch_state = self.rec.register(*channels.state)
+        self.ch_playout = self.rec.register(*channels.playout)
         self.rec.flush()
         self.stop = threading.Event()
         self.loop = DeadlineLoop(period_ns)
@@ -260,6 +264,7 @@ class Station:
         """The paced loop until ``n_max`` periods (-1: until stopped); returns periods run."""
         items = self.inbox.items
         write, rec_rx, rec_tx, rec_state = self.rec.write, self.ch_rx, self.ch_tx, self.ch_state
+        rec_playout = self.ch_playout
         sender = Sender(self.pub, rt_priority=self.args.rt_priority)
         put = sender.put
         read, apply = device.read, device.apply
@@ -282,12 +287,13 @@ class Station:
                     write(rec_rx, t_arr, data)
                     arrivals.append((t_arr, msg))
                 self.received += len(arrivals)
-                tau, out, log = step(t_ns - late, late, arrivals, read())
+                tau, out, log, playout = step(t_ns - late, late, arrivals, read())
                 apply(tau)
                 data = out.encode()
                 put(data)
                 write(rec_tx, t_ns, data)
                 write(rec_state, t_ns, log.encode())
+                write(rec_playout, t_ns, playout.encode())
                 k += 1
                 self.periods = k
                 if k == n_max:
@@ -316,6 +322,18 @@ class Station:
         self.rec.close()
         print(timing_line(self.name, timing), flush=True)
         return timing
+
+    def playout_line(self, direction: str, record: Any, period_s: float) -> str:
+        """What the station's playout did (``common.metrics.playout_summary``), one line."""
+        p = playout_summary(record, period_s)
+        if not p.get("received"):
+            return f"{self.name}: playout {direction}: nothing received"
+        return (
+            f"{self.name}: playout {direction}: added delay {p['added_delay_s'] * 1e3:.1f} ms, "
+            f"late {p['late_fraction'] * 100:.2f} %, skipped {p['skipped']}, "
+            f"repeated {p['repeated']}, interpolated {p['interpolated']}, "
+            f"re-anchors {p['reanchors']}, hold {p['hold_s']:.3f} s"
+        )
 
     def recorder_line(self, sent: str, state: str, received: str) -> str:
         """What was handed to the recorder, and what it wrote and dropped."""

@@ -30,7 +30,8 @@ from typing import Any
 import zenoh
 
 from common.config import Config, to_dict
-from common.messages import Command, Feedback, SlaveState, keys, validate_pair
+from common.messages import Command, Feedback, PlayoutState, SlaveState, keys, validate_pair
+from common.metrics import playout_summary
 from common.station.build import period_ns, slave_params
 from common.station.slave import slave_init, slave_period
 from plumbing.cliargs import UserErrorParser, guarded, nonneg_float
@@ -80,11 +81,15 @@ def run(args: Any, config: Config) -> int:
         },
     }
     channels = Channels(
-        (k.m2s_delivered, Command), (k.s2m_sent, Feedback), (k.slave_state, SlaveState)
+        (k.m2s_delivered, Command),
+        (k.s2m_sent, Feedback),
+        (k.slave_state, SlaveState),
+        (k.slave_playout, PlayoutState),
     )
     station = Station(NAME, args, conf, channels, period_ns(config), metadata)
     reporter = Reporter(NAME)
     state = None
+    playout = None
     try:
         if not station.connect():
             return 0
@@ -120,19 +125,23 @@ def run(args: Any, config: Config) -> int:
         state = slave_init(sp, device.read().q_rad, epoch)
 
         def step(t_ns: int, late_ns: int, arrivals: list, reading: Any) -> tuple:
-            nonlocal state
+            nonlocal state, playout
             state, out = slave_period(sp, state, t_ns, late_ns, arrivals, reading)
             for reason in out.new_rejections:
                 reporter.say(f"rejected command: {reason} (counted, reported once)")
-            return out.tau, out.feedback, out.log
+            playout = out.playout
+            return out.tau, out.feedback, out.log, out.playout
 
         n_max = round(args.duration_s / config.run.dt_s) if args.duration_s > 0 else -1
         station.run(step, device, n_max)
     finally:
         reporter.close()
         rejections = dict(state.reject_reasons) if state is not None else {}
-        station.close({"rejections": rejections})
+        station.close(
+            {"rejections": rejections, "playout": playout_summary(playout, config.run.dt_s)}
+        )
         print(station.recorder_line("feedback", "states", "commands"), flush=True)
+        print(station.playout_line("m2s", playout, config.run.dt_s), flush=True)
         detail = ", ".join(f"{r}={n}" for r, n in rejections.items()) or "none"
         print(f"{NAME}: rejected commands {sum(rejections.values())} ({detail})", flush=True)
         if state is not None and state.holding:

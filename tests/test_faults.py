@@ -33,7 +33,7 @@ PAIR = "f1"
 K = keys(PAIR)
 DELAY = "constant:0.05"
 WATCHDOG_S = 0.2
-SETS = ["receiver.jitter_buffer_s=0.02", f"safety.watchdog_s={WATCHDOG_S}"]
+SETS = [f"safety.watchdog_s={WATCHDOG_S}"]
 RT = ["--rt-priority", "10"]
 NS = 1_000_000_000
 WATCHDOG_NS = round(WATCHDOG_S * NS)

@@ -371,6 +371,11 @@ def run_hostile(tmp_path: Path) -> dict:
     assert m, slave_out
     total = int(m.group(1))
     got = {r: int(n) for r, n in (kv.split("=") for kv in m.group(2).split(", ") if "=" in kv)}
+    # A replayed or reordered seq is a duplicate rather than late when the playout still
+    # holds the original (its delay grew while the flood stalled the loop): one verdict.
+    order = {"not-newer": got.get("not-newer", 0) + got.pop("duplicate", 0)}
+    if order["not-newer"]:
+        got.update(order)
     res["slave_received_hostile"] = hostile_s
     res["slave_hostile_sent"] = sum(e["key"] == "m2s" for e in rg["sent"])
     res["slave_rejections"] = got

@@ -45,6 +45,8 @@ def random_message(cls, rng):
             values[name] = int(rng.integers(-(2**63), 2**63 - 1, endpoint=True))
         elif ros2 == "uint64":
             values[name] = int(rng.integers(0, 2**64 - 1, endpoint=True, dtype=np.uint64))
+        elif ros2 == "float64":
+            values[name] = float(rng.normal(scale=1e3))
         else:
             values[name] = tuple(float(x) for x in rng.normal(scale=1e3, size=2))
     return cls(**values)

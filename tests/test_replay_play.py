@@ -32,7 +32,7 @@ def write_2khz_log(path: Path) -> Path:
         for i in range(SECONDS * RATE_HZ):
             t = 10**12 + i * 1_000_000
             rec.write(a, t, Command(t, 1, i, z, z, z, z, z, 0).encode())
-            rec.write(b, t + 500_000, Feedback(t, 1, i, i, t, 1, z, z, z, 0).encode())
+            rec.write(b, t + 500_000, Feedback(t, 1, i, i, t, 1, float(i), z, z, z, z, 0).encode())
     return path
 
 

@@ -119,7 +119,7 @@ def run_master_restart(out: Path, watchdog_s: float = 0.2) -> dict:
     epochs, master 1's state count and the slave's stderr.
     """
     ep = f"tcp/127.0.0.1:{free_port()}"
-    sets = ["--set", "receiver.jitter_buffer_s=0", "--set", f"safety.watchdog_s={watchdog_s}"]
+    sets = ["--set", f"safety.watchdog_s={watchdog_s}"]
     station = ["--connect", ep, "--pair", "t1", *sets]
     master = ["master_station.station", *station, "--delay", "constant:0.05"]
     procs: list[Proc] = []

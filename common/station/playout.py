@@ -31,7 +31,9 @@ playout delay instead (``docs/playout.md``):
 * **Single late or lost messages** do not move the target (one sample of a window): the
   playout blends over the missing message (counted *interpolated*; the seq passed without
   having arrived is *skipped*) and drops it if it arrives after its place was passed
-  (rejected as ``not-newer``, counted late).
+  (rejected as ``not-newer``, counted late). A late message enters the statistics only
+  if it is at most the headroom (spread plus margin) late: the jitter's tail counts, a
+  replayed old message does not inflate the delay.
 * **Gaps.** When nothing at or beyond the playout position has arrived (the delay jumped
   up by more than the headroom, or the sender stopped), the playout holds its last
   position (*repeated* periods, the hold time): the station keeps applying the last
@@ -218,7 +220,6 @@ class Playout:
                 return IMPLAUSIBLE
             self.reset()
         self._implausible_run = 0
-        self._observe(d)
         if not self.started:
             self.started = True
             self.first_ns = t_arrival_ns
@@ -229,11 +230,16 @@ class Playout:
         elif seq < self.scan:
             if self.primed:
                 self.late += 1
+                # The jitter's tail counts (the target must follow it); a message far
+                # later than that is a replay or a stray, and must not inflate the delay.
+                if d <= self.offset_ns + self._spread() + p.margin_ns:
+                    self._observe(d)
                 return NOT_NEWER
             self.scan = seq  # the timeline has not started: an earlier message counts
         if seq in self._items:
             self.duplicate += 1
             return DUPLICATE
+        self._observe(d)
         self._items[seq] = (item, t_arrival_ns)
         if seq > self.newest:
             self.newest = seq
