@@ -61,10 +61,6 @@ def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     With ``args.mcap`` the run's messages go to that MCAP file as the stations and the
     relay would have recorded them.
     """
-    from common.accel import build_mode  # noqa: PLC0415
-    from common.sim import run  # noqa: PLC0415
-    from common.summary import summarize  # noqa: PLC0415
-
     config = load_config(
         args.config,
         args.set,
@@ -79,13 +75,26 @@ def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         from plumbing.recorder import Recorder, SimSink  # noqa: PLC0415
 
         with Recorder(args.mcap, metadata=sim_metadata(config, m2s, s2m)) as rec:
-            result = run(config, m2s, s2m, sink=SimSink(rec))
-    else:
-        result = run(config, m2s, s2m)
+            return run_and_summarize(config, m2s, s2m, sink=SimSink(rec))
+    return run_and_summarize(config, m2s, s2m)
+
+
+def run_and_summarize(config: Any, m2s: Any, s2m: Any, sink: Any = None) -> tuple[Any, dict]:
+    """One run and its ``teleop-sim`` summary (``teleop-sweep`` rows are these)."""
+    from common.accel import build_mode  # noqa: PLC0415
+    from common.sim import run  # noqa: PLC0415
+    from common.summary import summarize  # noqa: PLC0415
+
+    result = run(config, m2s, s2m, sink=sink)
     summary = summarize(result)
     # How the loop ran (common.accel), beside realtime_factor; not part of the log.
     summary["hot_path"] = build_mode()
     return result, summary
+
+
+def summary_of(config: Any, m2s: Any, s2m: Any) -> dict[str, Any]:
+    """The ``teleop-sim --summary`` JSON of one case."""
+    return run_and_summarize(config, m2s, s2m)[1]
 
 
 def sim_metadata(config: Any, m2s: Any, s2m: Any) -> dict[str, dict[str, str]]:

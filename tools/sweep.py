@@ -1,0 +1,375 @@
+"""``teleop-sweep``: a grid of ``teleop-sim`` cases run in parallel on Dask.
+
+Usage::
+
+    teleop-sweep --methods smo,smo-dc --delays SPEC [SPEC ...] --seeds 0,1 [--robot R]
+                 [--reference REF] [--duration-s S] [--config FILE.toml] [--set k=v ...]
+                 --out DIR [--workers N | --scheduler tcp://HOST:PORT]
+
+Every case (method x delay x seed) is one deterministic ``teleop-sim`` run; ``DIR/sweep.csv``
+has one row per case, in that order: ``robot, method, delay, seed`` as given, ``error``
+(empty unless the case failed), then every key of the ``teleop-sim --summary`` JSON of the
+case (nested keys joined with dots, values written as JSON scalars at full precision:
+``wall_s``, ``realtime_factor`` and ``hot_path`` describe the run, not the case).
+``DIR/map.png`` shows methods x profiles coloured by the delay-aligned RMS (the median
+over the seeds), unstable cases crossed out. A case that fails is a row with its error,
+not a crashed sweep.
+
+By default the cases run on a local Dask cluster of ``--workers`` processes (default: the
+CPU count); ``--scheduler`` sends them to an existing cluster (``dask scheduler``,
+``dask worker``; the workers need this package importable). Everything a case needs
+(configuration text, the parsed delay profiles) travels with it: workers read no files.
+The CSV is written (atomically) when the sweep is complete; until then rows go to
+``DIR/sweep.csv.partial`` as they come, so an interrupted sweep leaves no CSV that looks
+complete (and an earlier sweep's CSV in DIR stays until a new one replaces it).
+
+Exit status: 0 ok (also when some cases failed: see their rows), 2 bad input or an
+unreachable scheduler (one line on stderr), 1 other failures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import itertools
+import json
+import logging
+import math
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.channel.spec import describe, profile_from_dict
+from common.config import METHODS, REFERENCES, ROBOTS
+from common.errors import UserError
+from plumbing.cliargs import UserErrorParser, guarded, positive_float, positive_int
+from plumbing.files import read_text
+from tools.cli import profiles_of
+
+PROG = "teleop-sweep"
+CASE_COLUMNS = ("robot", "method", "delay", "seed", "error")
+TEXT_COLUMNS = ("robot", "method", "delay", "error")
+# How long to wait for an existing scheduler to answer. [s]
+CONNECT_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class Case:
+    """One ``teleop-sim`` run of the grid, with everything a worker needs."""
+
+    robot: str
+    method: str
+    delay: str  # the SPEC as given
+    seed: int
+    profiles: tuple[dict, dict]  # describe() of the m2s and s2m profiles
+    config_text: str | None
+    config_source: str
+    sets: tuple[str, ...]
+    reference: str | None
+    duration_s: float | None
+
+
+def run_case(case: Case) -> dict[str, Any]:
+    """The case's row: its identity, then its ``teleop-sim`` summary (or its error)."""
+    row: dict[str, Any] = {
+        "robot": case.robot,
+        "method": case.method,
+        "delay": case.delay,
+        "seed": case.seed,
+        "error": "",
+    }
+    try:
+        from common.config import resolve  # noqa: PLC0415
+        from tools.sim import summary_of  # noqa: PLC0415
+
+        config = resolve(
+            case.config_text,
+            list(case.sets),
+            source=case.config_source,
+            robot=case.robot,
+            method=case.method,
+            seed=case.seed,
+            reference=case.reference,
+            duration_s=case.duration_s,
+        )
+        m2s, s2m = (profile_from_dict(p) for p in case.profiles)
+        row.update(flatten(summary_of(config, m2s, s2m)))
+    except Exception as exc:  # noqa: BLE001 - a failed case is a row, not a crashed sweep
+        row["error"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
+    return row
+
+
+def flatten(summary: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """``(dotted key, scalar)`` of a nested summary, in its order."""
+    for key, value in summary.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            yield from flatten(value, f"{name}.")
+        else:
+            yield name, value
+
+
+def cell(value: Any) -> str:
+    """A CSV cell: strings as they are, everything else as its JSON text (full precision)."""
+    if isinstance(value, str):
+        return value
+    return json.dumps(value)
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of a ``sweep.csv`` with the JSON values decoded (inverse of :func:`cell`)."""
+
+    def value(text: str) -> Any:
+        try:
+            return json.loads(text)
+        except ValueError:
+            return text
+
+    with path.open(newline="") as f:
+        return [
+            {
+                k: (v if k in ("robot", "method", "delay", "error") else value(v))
+                for k, v in r.items()
+            }
+            for r in csv.DictReader(f)
+        ]
+
+
+def build_parser() -> UserErrorParser:
+    """Parser of ``teleop-sweep``."""
+    p = UserErrorParser(
+        prog=PROG,
+        description="Run a grid of teleop-sim cases (methods x delay profiles x seeds) "
+        "in parallel on Dask; write sweep.csv (one row per case) and map.png.",
+    )
+    p.add_argument("--methods", required=True, help=f"comma list of {', '.join(METHODS)}")
+    p.add_argument(
+        "--delays",
+        required=True,
+        nargs="+",
+        metavar="SPEC",
+        help="delay profiles (both directions): SPECs, profile FILE.toml (asymmetric "
+        "directions), recorded:RUN.mcap",
+    )
+    p.add_argument("--seeds", default="0", help="comma list of seeds (default 0)")
+    p.add_argument("--robot", choices=ROBOTS, default="pantograph", help="default pantograph")
+    p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
+    p.add_argument("--duration-s", type=positive_float, help="simulated time per case")
+    p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="repeatable"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=positive_int, help="local cluster size (default: the CPU count)"
+    )
+    where.add_argument(
+        "--scheduler", metavar="tcp://HOST:PORT", help="run on an existing Dask cluster"
+    )
+    p.add_argument("--no-map", action="store_true", help="do not draw map.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _list(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",")]
+    if not items or any(not x for x in items):
+        raise UserError(f"--{what}: expected a comma-separated list, got {text!r}")
+    return items
+
+
+def cases_of(args: argparse.Namespace) -> list[Case]:
+    """Validate everything on this host (methods, seeds, SPECs, configuration) first."""
+    from common.config import resolve  # noqa: PLC0415
+
+    methods = _list(args.methods, "methods")
+    for m in methods:
+        if m not in METHODS:
+            raise UserError(f"unknown method '{m}' (choose from {', '.join(METHODS)})")
+    seeds = []
+    for s in _list(args.seeds, "seeds"):
+        if not s.isdigit():
+            raise UserError(f"--seeds: {s!r} is not a non-negative integer")
+        seeds.append(int(s))
+    profiles = {}
+    for spec in args.delays:
+        m2s, s2m = profiles_of(spec)
+        profiles[spec] = (describe(m2s), describe(s2m))
+    text = read_text(args.config, "config file") if args.config else None
+    source = str(args.config) if args.config else "config"
+    for m in methods:  # every --set and the file are checked before the first case runs
+        resolve(text, list(args.set), source=source, robot=args.robot, method=m)
+    return [
+        Case(
+            args.robot,
+            m,
+            spec,
+            seed,
+            profiles[spec],
+            text,
+            source,
+            tuple(args.set),
+            args.reference,
+            args.duration_s,
+        )  # fmt: skip
+        for m, spec, seed in itertools.product(methods, args.delays, seeds)
+    ]
+
+
+@contextlib.contextmanager
+def dask_client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
+    """A ``distributed.Client`` on a local cluster or on ``scheduler`` (closed on exit)."""
+    from distributed import Client, LocalCluster  # noqa: PLC0415
+
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise UserError(f"cannot reach the Dask scheduler at {scheduler}: {msg}") from None
+        with client:
+            yield client
+        return
+    n = workers or os.cpu_count() or 1
+    with (
+        LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield client
+
+
+def run_sweep(cases: list[Case], client: Any, partial: Path, progress: bool) -> list[dict]:
+    """Every case's row, in the order of ``cases``; rows also go to ``partial`` as they come."""
+    from distributed import as_completed  # noqa: PLC0415
+    from tqdm import tqdm  # noqa: PLC0415
+
+    futures = client.map(run_case, cases, pure=False)
+    index = {f.key: i for i, f in enumerate(futures)}
+    rows: list[dict | None] = [None] * len(cases)
+    with (
+        partial.open("w") as log,
+        tqdm(total=len(cases), disable=not progress, file=sys.stderr, desc=PROG) as bar,
+    ):
+        for future in as_completed(futures):
+            i = index[future.key]
+            try:
+                rows[i] = future.result()
+            except Exception as exc:  # noqa: BLE001 - a lost worker is a failed case
+                c = cases[i]
+                rows[i] = dict(
+                    robot=c.robot, method=c.method, delay=c.delay, seed=c.seed,
+                    error=f"{type(exc).__name__}: {exc}",
+                )  # fmt: skip
+            log.write(json.dumps(rows[i]) + "\n")
+            log.flush()
+            bar.update(1)
+    return [r for r in rows if r is not None]
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    """``sweep.csv``: the case columns, then every summary key (first-seen order)."""
+    columns = list(CASE_COLUMNS)
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(columns)
+        for r in rows:
+            w.writerow([cell(r[k]) if k in r else "" for k in columns])
+    tmp.replace(path)
+
+
+def plot_map(rows: list[dict], path: Path) -> Path:
+    """Methods x profiles, colour = median delay-aligned RMS over the seeds [mrad]."""
+    import matplotlib  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+    from matplotlib.colors import LogNorm  # noqa: PLC0415
+    from matplotlib.patches import Rectangle  # noqa: PLC0415
+
+    from tools.plots import _figure, _save  # noqa: PLC0415
+
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    delays = list(dict.fromkeys(r["delay"] for r in rows))
+    rms = np.full((len(methods), len(delays)), np.nan)
+    unstable = np.zeros_like(rms, dtype=bool)
+    failed = np.zeros_like(rms, dtype=bool)
+    for i, m in enumerate(methods):
+        for j, d in enumerate(delays):
+            here = [r for r in rows if r["method"] == m and r["delay"] == d]
+            ok = [r for r in here if not r.get("error")]
+            failed[i, j] = len(ok) < len(here)
+            values = [r.get("delay_aligned_rms_rad") for r in ok]
+            values = [v for v in values if isinstance(v, float) and math.isfinite(v)]
+            if values:
+                rms[i, j] = float(np.median(values)) * 1e3
+            unstable[i, j] = any(not r.get("stable") for r in ok)
+    fig = _figure(max(6.0, 1.3 * len(delays) + 2.5), max(3.0, 0.6 * len(methods) + 2.0))
+    ax = fig.add_subplot()
+    finite = rms[np.isfinite(rms)]
+    norm = None
+    if finite.size:
+        norm = LogNorm(vmin=max(finite.min(), 1e-3), vmax=max(finite.max(), 1e-2))
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")  # failed or diverged
+    im = ax.imshow(np.ma.masked_invalid(rms), cmap=cmap, norm=norm, aspect="auto")
+    for i in range(len(methods)):
+        for j in range(len(delays)):
+            v = rms[i, j]
+            if np.isfinite(v):
+                text = f"{v:.3g}"
+                color = "white" if norm is None or norm(v) < 0.6 else "black"
+            else:
+                text, color = ("error" if failed[i, j] else "n/a"), "black"
+            if unstable[i, j]:
+                ax.add_patch(
+                    Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="//", ec="red", lw=0)
+                )
+                text += "\nunstable"
+            ax.text(j, i, text, ha="center", va="center", fontsize="small", color=color)
+    ax.set_xticks(range(len(delays)), delays, rotation=30, ha="right", fontsize="small")
+    ax.set_yticks(range(len(methods)), methods)
+    if norm is not None:
+        fig.colorbar(im, ax=ax, label="delay-aligned RMS [mrad]")
+    robots = ", ".join(sorted({r["robot"] for r in rows}))
+    ax.set_title(
+        f"teleop-sweep: {robots}, {len(rows)} cases (median over seeds; hatched: unstable)",
+        fontsize="medium",
+    )
+    return _save(fig, path)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``teleop-sweep``."""
+
+    def body() -> int:
+        args = build_parser().parse_args(argv)
+        cases = cases_of(args)
+        out = Path(args.out)
+        final, partial = out / "sweep.csv", out / "sweep.csv.partial"
+        with dask_client(args.workers, args.scheduler) as client:
+            out.mkdir(parents=True, exist_ok=True)
+            rows = run_sweep(cases, client, partial, progress=not args.quiet)
+        write_csv(rows, final)
+        partial.unlink(missing_ok=True)
+        failed = sum(bool(r.get("error")) for r in rows)
+        if not args.no_map:
+            plot_map(rows, out / "map.png")
+        print(f"{PROG}: {len(rows)} cases ({failed} failed) -> {final}")
+        return 0
+
+    return guarded(PROG, body)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
