@@ -20,9 +20,9 @@ from tools.demo import main as demo_main
 SETS = ["reference.draw_s=6", "reference.hold_s=3"]
 
 
-def run_demo(out: Path, sets: list[str] = SETS, timeout_s: float = 120) -> dict:
+def run_demo(out: Path, sets: list[str] = SETS, timeout_s: float = 120, extra: tuple = ()) -> dict:
     """``teleop-demo`` on loopback with ``sets``; returns its ``summary.json``."""
-    argv = [sys.executable, "-m", "tools.demo", "--out", str(out)]
+    argv = [sys.executable, "-m", "tools.demo", "--out", str(out), *extra]
     argv += ["--listen", f"tcp/127.0.0.1:{free_port()}"]
     for s in sets:
         argv += ["--set", s]
@@ -54,10 +54,40 @@ def test_demo_tracks_like_the_simulator(tmp_path):
         assert 0.0 <= summary["loop_within_tolerance_fraction"][role] <= 1.0
 
 
+@pytest.mark.slow
+def test_demo_under_a_profile_change_tracks_like_the_simulator_on_its_trace(tmp_path):
+    """``teleop-netem set --delay constant:1.0`` 4 s into the run (a step up in the middle
+    of the motion): one re-anchor each way, smo-dc ends on the master, and the networked
+    run is within 2x of teleop-sim on the delays it recorded (teleop-replay resim)."""
+    out = tmp_path / "run"
+    sets = ["reference.draw_s=6", "reference.hold_s=4"]
+    summary = run_demo(out, sets, extra=("--method", "smo-dc", "--change", "4=constant:1.0"))
+    (change,) = summary["profile_changes"]
+    assert change["rc"] == 0
+    assert 4.0 <= change["at_s"] < 4.5
+    for d in ("m2s", "s2m"):
+        assert summary["playout"][d]["reanchors"] == 1
+    assert summary["stable"]
+    assert summary["final_error_rad"] < 1e-3
+    logs = [str(out / f"{n}.mcap") for n in ("master", "slave", "relay")]
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.replay.cli", "resim", "--out", str(out / "resim"), *logs],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    sim = json.loads((out / "resim" / "summary.json").read_text())
+    assert sim["playout"]["m2s"]["reanchors"] == 1
+    assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]
+    assert sim["delay_aligned_rms_rad"] <= 2.0 * summary["delay_aligned_rms_rad"]
+
+
 @pytest.mark.parametrize(
     "argv",
     [
         ["--out", "d", "--method", "nope"],
+        ["--out", "d", "--change", "4"],
+        ["--out", "d", "--change", "x=constant:1"],
+        ["--out", "d", "--change", "3=constant:-1"],
         ["--out", "d", "--listen", "tcp/localhost"],
         ["--out", "d", "--delay", "weird:1"],
         ["--out", "d", "--set", "reference.draw_s=-1"],

@@ -6,10 +6,14 @@ waits for the master to finish its reference, stops the relay and the slave with
 ``teleop-replay report`` computes from them (the ``teleop-sim`` metrics, realized delays,
 relay and loop timing) plus the message accounting per hop, and the report's figures.
 
+``--change AT_S=SPEC`` (repeatable) changes the relay's profile ``AT_S`` seconds after the
+master started its reference, with ``teleop-netem set`` exactly as a user would from
+another shell; the changes and their acknowledgements are in the summary.
+
 Usage::
 
     teleop-demo --out DIR [--duration-s S] [--delay SPEC] [--method NAME]
-                [--listen tcp/127.0.0.1:7447] [--set k=v ...]
+                [--listen tcp/127.0.0.1:7447] [--set k=v ...] [--change AT_S=SPEC ...]
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -27,6 +32,7 @@ from typing import Any
 
 from common.channel.models import DEFAULT_SPEC
 from common.config import METHODS, REFERENCES
+from common.errors import UserError
 from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe
 from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
@@ -61,7 +67,62 @@ def build_parser() -> argparse.ArgumentParser:
         "back to normal scheduling without CAP_SYS_NICE; 0 = off (default %(default)s)",
     )
     p.add_argument("--timeout-s", type=nonneg_float, default=120.0, help="master time limit")
+    p.add_argument(
+        "--change",
+        action="append",
+        default=[],
+        type=profile_change,
+        metavar="AT_S=SPEC",
+        help="teleop-netem set --delay SPEC, AT_S seconds into the master's run (repeatable)",
+    )
     return p
+
+
+def profile_change(text: str) -> tuple[float, str]:
+    """``AT_S=SPEC`` of ``--change``: the time and a SPEC that parses (files read here)."""
+    at, sep, spec = text.partition("=")
+    try:
+        at_s = float(at)
+    except ValueError:
+        at_s = math.nan
+    if not sep or not math.isfinite(at_s) or at_s < 0.0:
+        raise argparse.ArgumentTypeError(f"expected AT_S=SPEC with AT_S >= 0, got {text!r}")
+    try:
+        load_profiles(spec)
+    except UserError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return at_s, spec
+
+
+def _apply_changes(
+    changes: list[tuple[float, str]], args: argparse.Namespace, out: Path, master_err: Path,
+    master: subprocess.Popen,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Run ``teleop-netem set`` at each change's time after the master started its run."""
+    done: list[dict[str, Any]] = []
+    t_run = None
+    while t_run is None and master.poll() is None:
+        if "slave present; running" in master_err.read_text(errors="replace"):
+            t_run = time.monotonic()
+        else:
+            time.sleep(0.01)
+    if t_run is None:
+        return done
+    for at_s, spec in sorted(changes):
+        while time.monotonic() < t_run + at_s and master.poll() is None:
+            time.sleep(0.005)
+        if master.poll() is not None:
+            break
+        t = time.monotonic() - t_run
+        cmd = [sys.executable, "-m", "netem.relay", "set", "--connect", args.listen,
+               "--pair", args.pair, "--delay", spec]  # fmt: skip
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+        done.append(
+            {"at_s": t, "spec": spec, "rc": r.returncode, "reply": (r.stdout + r.stderr).strip()}
+        )
+        with (out / "changes.log").open("a") as log:
+            log.write(f"{t:.3f} s: {' '.join(cmd)}\n{r.stdout}{r.stderr}")
+    return done
 
 
 def _start(cmd: list[str], out: Path, name: str) -> subprocess.Popen:
@@ -235,8 +296,11 @@ def run(args: argparse.Namespace) -> int:
         procs["relay"] = _start(relay_cmd, out, "relay")
         procs["slave"] = _start(slave_cmd, out, "slave")
         procs["master"] = _start(master_cmd, out, "master")
+        changes = _apply_changes(args.change, args, out, out / "master.stderr", procs["master"])
         try:
-            rc_master = procs["master"].wait(timeout=args.timeout_s)
+            rc_master = procs["master"].wait(
+                timeout=max(0.0, args.timeout_s - (time.monotonic() - t0))
+            )
         except subprocess.TimeoutExpired:
             print(f"{NAME}: error: master did not finish in {args.timeout_s} s", file=sys.stderr)
             rc_master = stop_process(procs["master"])
@@ -256,6 +320,8 @@ def run(args: argparse.Namespace) -> int:
     summary, acc = summarize(out, args.pair, wall_s)
     summary["method"] = args.method
     summary["delay"] = args.delay
+    if args.change:
+        summary["profile_changes"] = changes
     summary = json_safe(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plots = out / "plots"
