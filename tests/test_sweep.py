@@ -37,7 +37,7 @@ def _case(row):
 def local_rows(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
     assert main([*ARGS, "--workers", "2", "--out", str(out)]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["map.png", "sweep.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["map.png", "sweep.csv", "sweep.md"]
     return read_rows(out / "sweep.csv")
 
 

@@ -12,7 +12,8 @@ has one row per case, in that order: ``robot, method, delay, seed`` as given, ``
 case (nested keys joined with dots, values written as JSON scalars at full precision:
 ``wall_s``, ``realtime_factor`` and ``hot_path`` describe the run, not the case).
 ``DIR/map.png`` shows methods x profiles coloured by the delay-aligned RMS (the median
-over the seeds), unstable cases crossed out. A case that fails is a row with its error,
+over the seeds), unstable cases hatched; ``DIR/sweep.md`` is the same grid as a Markdown
+table (worst case over the seeds: delay-aligned RMS / max / final error in mrad). A case that fails is a row with its error,
 not a crashed sweep.
 
 By default the cases run on a local Dask cluster of ``--workers`` processes (default: the
@@ -291,6 +292,39 @@ def write_csv(rows: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
+def format_table(rows: list[dict]) -> str:
+    """Profiles x methods, worst over the seeds: ``rms / max / final`` [mrad], ``U`` unstable."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    delays = list(dict.fromkeys(r["delay"] for r in rows))
+
+    def worst(here: list[dict], key: str) -> float:
+        values = [r.get(key) for r in here]
+        if any(not isinstance(v, float) or not math.isfinite(v) for v in values):
+            return math.nan
+        return max(values) * 1e3
+
+    lines = [
+        "| profile | " + " | ".join(methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for d in delays:
+        cells = []
+        for m in methods:
+            here = [r for r in rows if r["method"] == m and r["delay"] == d]
+            if not here or any(r.get("error") for r in here):
+                cells.append("error")
+                continue
+            text = " / ".join(
+                f"{worst(here, k):.3g}"
+                for k in ("delay_aligned_rms_rad", "delay_aligned_max_rad", "final_error_rad")
+            )
+            if any(not r.get("stable") for r in here):
+                text += " **U**"
+            cells.append(text)
+        lines.append(f"| `{d}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot_map(rows: list[dict], path: Path) -> Path:
     """Methods x profiles, colour = median delay-aligned RMS over the seeds [mrad]."""
     import matplotlib  # noqa: PLC0415
@@ -362,6 +396,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows = run_sweep(cases, client, partial, progress=not args.quiet)
         write_csv(rows, final)
         partial.unlink(missing_ok=True)
+        (out / "sweep.md").write_text(format_table(rows) + "\n")
         failed = sum(bool(r.get("error")) for r in rows)
         if not args.no_map:
             plot_map(rows, out / "map.png")
