@@ -13,8 +13,8 @@ case (nested keys joined with dots, values written as JSON scalars at full preci
 ``wall_s``, ``realtime_factor`` and ``hot_path`` describe the run, not the case).
 ``DIR/map.png`` shows methods x profiles coloured by the delay-aligned RMS (the median
 over the seeds), unstable cases hatched; ``DIR/sweep.md`` is the same grid as a Markdown
-table (worst case over the seeds: delay-aligned RMS / max / final error in mrad). A case that fails is a row with its error,
-not a crashed sweep.
+table (worst case over the seeds: delay-aligned RMS / max / final error in mrad). A case
+that fails is a row with its error, not a crashed sweep.
 
 By default the cases run on a local Dask cluster of ``--workers`` processes (default: the
 CPU count); ``--scheduler`` sends them to an existing cluster (``dask scheduler``,
