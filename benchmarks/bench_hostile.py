@@ -31,7 +31,22 @@ def payloads(kind: str, n: int, rng: np.random.Generator) -> list[bytes]:
     out = []
     for i in range(n):
         v = float(rng.choice([math.nan, math.inf, 1e300, 0.1]))
-        out.append(Command(i, 1, i, (v, 0.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (0.1, 0.1), 1))
+        out.append(
+            Command(
+                i,
+                1,
+                i,
+                (v, 0.0),
+                (0.0, 0.0),
+                (0.0, 0.0),
+                (1.0, 1.0),
+                (0.1, 0.1),
+                1,
+                (0.0, 0.0),
+                0.0,
+                0.0,
+            )
+        )
     return [c.encode() for c in out]
 
 

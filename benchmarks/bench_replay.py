@@ -53,12 +53,16 @@ def write_log(path: Path, messages: int) -> float:
                 w(ch["cd"], t, cmds[(i - lag) % ring])
                 w(ch["fd"], t, fbs[(i - lag) % ring])
             j = i - lag - 1
-            w(ch["ss"], t, SlaveState(t, i, q, q, q, q, q, j, 0, 0, 0, 0).encode())
-            fb = Feedback(t, 1, i, j, 0, 1, float(j), q, q, q, q, 0).encode()
+            w(
+                ch["ss"],
+                t,
+                SlaveState(t, i, q, q, q, q, q, j, float(j), 0, 0, 0, 0, q, 0.0, q, 0.0).encode(),
+            )
+            fb = Feedback(t, 1, i, j, 0, 1, float(j), q, q, q, q, 0, q, q, q, q, 0.0).encode()
             w(ch["fs"], t, fb)
-            c = Command(t, 1, i, q, q, q, q, q, 0).encode()
+            c = Command(t, 1, i, q, q, q, q, q, 0, q, 0.0, 0.0).encode()
             w(ch["cs"], t, c)
-            state = MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1, 0)
+            state = MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1, 0, q, 0.0)
             w(ch["ms"], t, state.encode())
             cmds[i % ring] = c
             fbs[i % ring] = fb

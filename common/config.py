@@ -20,8 +20,9 @@ from common.control.controllers import METHODS
 from common.errors import UserError
 
 ROBOTS = ("pantograph", "scara")
-REFERENCES = ("five", "circle", "step")
-__all__ = ["METHODS", "REFERENCES", "ROBOTS", "Config", "resolve"]
+REFERENCES = ("five", "circle", "step", "press")
+ENVIRONMENTS = ("free", "wall", "soft")
+__all__ = ["ENVIRONMENTS", "METHODS", "REFERENCES", "ROBOTS", "Config", "resolve"]
 
 
 def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
@@ -41,7 +42,7 @@ class RunConfig:
     robot: str = "pantograph"
     # Controller name, see common.control.controllers.METHODS.
     method: str = "smo"
-    # Operator reference: "five" (paper Fig. 8), "circle" or "step".
+    # Operator reference: "five" (paper Fig. 8), "circle", "step" or "press" (contact).
     reference: str = "five"
     # Seed of every random stream (channel delays, loss, duplication). [-]
     seed: int = 0
@@ -206,14 +207,25 @@ class CdobConfig:
 
 @dataclass(frozen=True)
 class OperatorConfig:
-    """Hand impedance that pulls the master handle along the reference."""
+    """The operator's hand: an impedance (mass, spring, damper) toward the intended position.
+
+    The master's displayed force acts back on it through the handle.
+    """
 
     # Cartesian stiffness of the hand. [N/m]
     stiffness_n_per_m: float = 400.0
     # Cartesian damping of the hand. [N s/m]
     damping_ns_per_m: float = 6.0
+    # Mass of the hand on the handle, moving with it (the handle's force sensor measures the
+    # arm's spring and damper above). [kg]
+    hand_mass_kg: float = 0.0
+    # The hand's damping while it presses (--reference press): a pressing hand grips
+    # firmer. [N s/m]
+    press_damping_ns_per_m: float = 12.0
 
     def __post_init__(self) -> None:
+        _finite("operator.hand_mass_kg", self.hand_mass_kg, nonneg=True)
+        _finite("operator.press_damping_ns_per_m", self.press_damping_ns_per_m, nonneg=True)
         _finite("operator.stiffness_n_per_m", self.stiffness_n_per_m, nonneg=True)
         _finite("operator.damping_ns_per_m", self.damping_ns_per_m, nonneg=True)
 
@@ -230,15 +242,109 @@ class ReferenceConfig:
     hold_s: float = 6.0
     # Scale of the shape relative to its default size. [-]
     scale: float = 1.0
+    # press: the force the hand asks of the surface, held for press_hold_s after moving its
+    # intended position past the surface in press_ramp_s; approach and retract speed. [N],
+    # [s], [s], [m/s]
+    press_force_n: float = 2.0
+    press_hold_s: float = 6.0
+    press_ramp_s: float = 1.0
+    press_speed_m_s: float = 0.01
 
     def __post_init__(self) -> None:
         _finite("reference.draw_s", self.draw_s, positive=True)
         _finite("reference.lead_s", self.lead_s, nonneg=True)
         _finite("reference.hold_s", self.hold_s, nonneg=True)
         _finite("reference.scale", self.scale, positive=True)
+        _finite("reference.press_force_n", self.press_force_n, positive=True)
+        _finite("reference.press_hold_s", self.press_hold_s, nonneg=True)
+        _finite("reference.press_ramp_s", self.press_ramp_s, positive=True)
+        _finite("reference.press_speed_m_s", self.press_speed_m_s, positive=True)
 
 
 PLAYOUTS = ("adaptive", "newest")
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    """What the slave's handle touches (common.model.environment)."""
+
+    # "free" (nothing), "wall" (a stiff planar surface) or "soft" (a compliant one).
+    kind: str = "free"
+    # Outward unit normal of the surface, out of the object into free space. [-]
+    normal: tuple[float, float] = (0.0, -1.0)
+    # Distance of the surface from the workspace centre (where "press" starts), along
+    # -normal. [m]
+    offset_m: float = 0.02
+    # Contact stiffness and damping; 0 takes the kind's default (wall 3000 N/m and
+    # 3 N s/m, soft 200 N/m and 1 N s/m: stable on both robots at 1 kHz). [N/m], [N s/m]
+    stiffness_n_per_m: float = 0.0
+    damping_ns_per_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ENVIRONMENTS:
+            raise UserError(
+                f"unknown environment '{self.kind}' (choose from {', '.join(ENVIRONMENTS)})"
+            )
+        if len(self.normal) != 2:
+            raise UserError("environment.normal needs 2 values")
+        for v in self.normal:
+            _finite("environment.normal", v)
+        if math.hypot(*self.normal) < 1e-9:
+            raise UserError("environment.normal must not be zero")
+        _finite("environment.offset_m", self.offset_m, positive=True)
+        _finite("environment.stiffness_n_per_m", self.stiffness_n_per_m, nonneg=True)
+        _finite("environment.damping_ns_per_m", self.damping_ns_per_m, nonneg=True)
+
+    @property
+    def contact(self) -> tuple[float, float]:
+        """(stiffness [N/m], damping [N s/m]) with the kind's defaults filled in."""
+        k0, b0 = {"wall": (3000.0, 3.0), "soft": (200.0, 1.0)}.get(self.kind, (0.0, 0.0))
+        return (self.stiffness_n_per_m or k0, self.damping_ns_per_m or b0)
+
+
+@dataclass(frozen=True)
+class ForceConfig:
+    """Force reflection: the contact methods and the slave's force estimate."""
+
+    # Where the slave's force comes from: "rfob" (reaction force observer on its DOB) or
+    # "sensor" (a handle force sensor).
+    source: str = "rfob"
+    # Cut-off of the reaction force observer's low-pass. [rad/s]
+    rfob_cutoff_rad_s: float = 1000.0
+    # Natural frequency of the slave's position PD in the contact methods (pf, wave, tdpa),
+    # pole placement on J_nom, zeta 1. [rad/s]
+    slave_omega_n_rad_s: float = 100.0
+    # Natural frequency of smo-fr's local PD on the slave (it follows the prediction; its
+    # stiffness matters only where the prediction is wrong, e.g. before a contact is known).
+    # [rad/s]
+    local_omega_n_rad_s: float = 30.0
+    # Wave impedance b of the wave variables, as a multiple of that PD's damping. [-]
+    wave_impedance_scale: float = 3.0
+    # Cut-off of the slave's low-pass on the waves it receives. [Hz]
+    wave_filter_hz: float = 5.0
+    # Wave and TDPA slaves pull their reference toward the master's delayed position at this
+    # rate (drift compensation). [1/s]
+    drift_rate_1_s: float = 1.0
+    # smo-fr: a contact is detected above this force; its environment estimate is clamped to
+    # this stiffness range, and its surface moves at most this fast. [N], [N/m], [m/s]
+    contact_threshold_n: float = 0.02
+    min_stiffness_n_per_m: float = 50.0
+    max_stiffness_n_per_m: float = 6000.0
+    surface_rate_m_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.source not in ("rfob", "sensor"):
+            raise UserError(f"unknown force.source '{self.source}' (choose from rfob, sensor)")
+        for name in (
+            "rfob_cutoff_rad_s", "slave_omega_n_rad_s", "local_omega_n_rad_s",
+            "wave_impedance_scale", "wave_filter_hz",
+            "contact_threshold_n", "min_stiffness_n_per_m", "max_stiffness_n_per_m",
+            "surface_rate_m_s",
+        ):  # fmt: skip
+            _finite(f"force.{name}", getattr(self, name), positive=True)
+        _finite("force.drift_rate_1_s", self.drift_rate_1_s, nonneg=True)
+        if self.max_stiffness_n_per_m < self.min_stiffness_n_per_m:
+            raise UserError("force.max_stiffness_n_per_m is below force.min_stiffness_n_per_m")
 
 
 @dataclass(frozen=True)
@@ -335,6 +441,8 @@ class Config:
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     safety: SlaveSafetyConfig = field(default_factory=SlaveSafetyConfig)
     receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    force: ForceConfig = field(default_factory=ForceConfig)
     # Base (true) robot parameters, one table per robot; common.model.robots defaults.
     pantograph: Any = None
     scara: Any = None

@@ -53,6 +53,9 @@ from common.errors import UserError
 __all__ = [
     "CDR_LE_HEADER",
     "COMMAND_FLAG_SLAVE_DOB",
+    "COMMAND_FLAG_SLAVE_RFOB",
+    "COMMAND_FLAG_TDPA",
+    "COMMAND_FLAG_WAVE",
     "DIRECTION_M2S",
     "DIRECTION_S2M",
     "FEEDBACK_FLAG_TORQUE_LIMITED",
@@ -109,6 +112,14 @@ _ALIASES: Mapping[str, str] = MappingProxyType(
 
 #: ``Command.flags`` bit 0: the slave runs its disturbance observer.
 COMMAND_FLAG_SLAVE_DOB = 1 << 0
+#: ``Command.flags`` bit 1: the slave compensates only its model's terms (its DOB minus the
+#: reaction force observer's external torque), so the environment acts on it, and reports
+#: the external force.
+COMMAND_FLAG_SLAVE_RFOB = 1 << 1
+#: ``Command.flags`` bit 2: the slave runs the wave-variable port.
+COMMAND_FLAG_WAVE = 1 << 2
+#: ``Command.flags`` bit 3: the slave runs the TDPA port (passivity observer and controller).
+COMMAND_FLAG_TDPA = 1 << 3
 #: ``Feedback.flags`` bit 0: the slave's watchdog holds (commands too old).
 FEEDBACK_FLAG_WATCHDOG_HOLD = 1 << 0
 #: ``Feedback.flags`` bit 1: the applied torque was clipped to the limit.
@@ -280,7 +291,11 @@ def message_spec(cls: type, name: str) -> MessageSpec:
 
 @cython.dataclasses.dataclass(frozen=True)
 class Command(Message):
-    """Master → slave. Slave law: ``tau = tau_nm + kp*(q_ref - q) + kd*(dq_ref - dq)``."""
+    """Master → slave. Slave law: ``tau = tau_nm + kp*(q_ref - q) + kd*(dq_ref - dq)``.
+
+    The wave and TDPA slaves run their port on it instead (``flags``), see
+    :mod:`common.station.slave`.
+    """
 
     # Sender monotonic time [ns].
     stamp_ns: Int64
@@ -298,8 +313,14 @@ class Command(Message):
     kp_nm_per_rad: Vec2
     # Velocity gain [N·m·s/rad].
     kd_nms_per_rad: Vec2
-    # Bit 0: COMMAND_FLAG_SLAVE_DOB.
+    # Bit 0: COMMAND_FLAG_SLAVE_DOB, 1: _SLAVE_RFOB, 2: _WAVE, 3: _TDPA.
     flags: UInt64
+    # Wave variable u_m of the wave method [sqrt(N·m·rad/s)], and its impedance b
+    # [N·m·s/rad] (0 otherwise).
+    wave_u: Vec2
+    wave_b: Float64
+    # TDPA: energy that entered the network at the master so far [J] (0 otherwise).
+    energy_j: Float64
 
 
 @cython.dataclasses.dataclass(frozen=True)
@@ -331,6 +352,16 @@ class Feedback(Message):
     tau_dis_hat_nm: Vec2
     # Bit 0: FEEDBACK_FLAG_WATCHDOG_HOLD, bit 1: FEEDBACK_FLAG_TORQUE_LIMITED.
     flags: UInt64
+    # Handle position [m].
+    x_m: Vec2
+    # The slave's estimate of the environment's torque on its joints and force on its
+    # handle (reaction force observer or sensor; 0 unless the command asks) [N·m], [N].
+    tau_ext_hat_nm: Vec2
+    f_ext_hat_n: Vec2
+    # Wave variable v_s of the wave method [sqrt(N·m·rad/s)] (0 otherwise).
+    wave_v: Vec2
+    # TDPA: energy that entered the network at the slave so far [J] (0 otherwise).
+    energy_j: Float64
 
 
 @cython.dataclasses.dataclass(frozen=True)
@@ -367,6 +398,10 @@ class MasterState(Message):
     # Feedback rejected so far: malformed payloads plus the core's rejections (stale
     # seq, non-finite values).
     rejected_total: UInt64
+    # Force displayed to the operator, at the handle [N].
+    f_display_n: Vec2
+    # Passivity observer (TDPA) or energy into the channel so far (wave) [J]; NaN otherwise.
+    passivity_j: Float64
 
 
 @cython.dataclasses.dataclass(frozen=True)
@@ -394,6 +429,14 @@ class SlaveState(Message):
     flags: UInt64
     # Commands rejected so far (stale, wrong epoch, undecodable).
     rejected_total: UInt64
+    # The environment's force on the handle (simulated plant or sensor) [N] and the
+    # penetration [m] (NaN if unknown).
+    f_contact_n: Vec2
+    penetration_m: Float64
+    # The slave's estimate of that force (sent back) [N].
+    f_ext_hat_n: Vec2
+    # Passivity observer (TDPA) or energy out of the channel so far (wave) [J]; NaN otherwise.
+    passivity_j: Float64
 
 
 @cython.dataclasses.dataclass(frozen=True)

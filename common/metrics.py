@@ -137,6 +137,111 @@ def tracking_metrics(
     }
 
 
+# A contact is a force on the slave's handle above this. [N]
+CONTACT_N = 0.05
+# With an object: a stable run stays out of it by less than this. [m]
+STABLE_PENETRATION_M = 0.05
+
+
+def force_metrics(
+    *,
+    dt_s: float,
+    method: str,
+    f_display: np.ndarray,
+    f_contact: np.ndarray,
+    f_hat: np.ndarray,
+    penetration: np.ndarray,
+    cmd_pos: np.ndarray,
+    hold_window_s: tuple[float, float],
+    passivity_m: np.ndarray,
+    passivity_s: np.ndarray,
+) -> dict[str, Any]:
+    """Contact metrics (``docs/metrics.md``), aligned like the position metrics.
+
+    Args:
+        dt_s: loop period. [s]
+        method: the run's method (which energy figure applies).
+        f_display: force displayed at the master, by command seq, (N, 2). [N]
+        f_contact: the environment's force on the slave's handle, by slave period. [N]
+        f_hat: the slave's estimate of it, by slave period. [N]
+        penetration: by slave period. [m]
+        cmd_pos: playout position of the command applied per slave period (-1: none).
+        hold_window_s: the press's hold, in the master's time (NaN: none). [s]
+        passivity_m: the master's energy figure by seq (TDPA observer; wave: energy into
+            the channel so far). [J]
+        passivity_s: the slave's by slave period (TDPA observer; wave: energy out). [J]
+    """
+    valid = (cmd_pos >= 0) & (cmd_pos <= len(f_display) - 1)
+    pos = cmd_pos[valid]
+    fc = f_contact[valid]
+    err = np.hypot(*(at_position(f_display, pos) - fc).T) if pos.size else np.array([])
+    mag = np.hypot(*f_contact.T)
+    touching = mag > CONTACT_N
+    t0, t1 = hold_window_s
+    in_hold = valid.copy()
+    in_hold[valid] = (pos * dt_s >= t0) & (pos * dt_s <= t1)
+    first = int(np.argmax(touching)) if touching.any() else None
+    losses = late_losses = 0
+    if first is not None and math.isfinite(t1):
+        last = np.flatnonzero(valid & (cmd_pos * dt_s <= t1))
+        end = int(last[-1]) + 1 if last.size else first
+        seg = touching[first:end]
+        losses = int(np.sum(seg[:-1] & ~seg[1:])) if seg.size > 1 else 0
+        # the second half of the hold: a bounce there is sustained, not an impact's
+        mid = np.flatnonzero(valid & (cmd_pos * dt_s >= 0.5 * (t0 + t1)))
+        start = max(first, int(mid[0])) if mid.size else end
+        seg = touching[start:end]
+        late_losses = int(np.sum(seg[:-1] & ~seg[1:])) if seg.size > 1 else 0
+    hat_err = np.hypot(*(f_hat[touching] - f_contact[touching]).T) if touching.any() else []
+    out = {
+        "force_error_rms_n": _rms(np.asarray(err)),
+        "force_error_max_n": float(np.nanmax(err)) if len(err) else math.nan,
+        "penetration_max_m": float(np.nanmax(penetration))
+        if np.isfinite(penetration).any()
+        else math.nan,
+        "contact_force_mean_n": float(np.mean(mag[in_hold])) if in_hold.any() else math.nan,
+        "display_force_mean_n": float(
+            np.mean(np.hypot(*at_position(f_display, cmd_pos[in_hold]).T))
+        )
+        if in_hold.any()
+        else math.nan,
+        "contact_losses": losses,
+        "contact_losses_late": late_losses,
+        "contact_s": float(np.sum(touching)) * dt_s,
+        "rfob_error_rms_n": _rms(np.asarray(hat_err)),
+        "passivity_min_j": math.nan,
+    }
+    if method == "tdpa":
+        both = np.concatenate([passivity_m[np.isfinite(passivity_m)],
+                               passivity_s[np.isfinite(passivity_s)]])  # fmt: skip
+        out["passivity_min_j"] = float(both.min()) if both.size else math.nan
+    elif method == "wave":
+        n = min(len(passivity_m), len(passivity_s))
+        stored = passivity_m[:n] - np.nan_to_num(passivity_s[:n])
+        out["passivity_min_j"] = float(np.nanmin(stored)) if n else math.nan
+    return out
+
+
+def contact_stable(tracking: dict[str, Any], force: dict[str, Any], finished: bool) -> bool:
+    """``stable`` with an object.
+
+    The run finished, its states are finite (the tracking verdict's 0.2 rad bound is for
+    free space: in contact the master may stand deeper than the slave), it ended where the
+    master was, did not bounce off in the second half of the press's hold (an impact may
+    bounce; a sustained bounce is an unstable contact), and stayed out of the object by
+    less than ``STABLE_PENETRATION_M``.
+    """
+    final = tracking.get("final_aligned_error_rad", math.nan)
+    pen = force.get("penetration_max_m", math.nan)
+    return bool(
+        finished
+        and math.isfinite(tracking.get("delay_aligned_max_rad", math.nan))
+        and final < STABLE_FINAL_ERROR_RAD
+        and force.get("contact_losses_late", 1) == 0
+        and (pen < STABLE_PENETRATION_M or not math.isfinite(pen))
+    )
+
+
 def playout_summary(record: Any, period_s: float) -> dict[str, Any]:
     """What a station's playout did, from its last ``PlayoutState`` (totals).
 

@@ -116,6 +116,12 @@ class Columns(NamedTuple):
     # the station's playout (PlayoutState fields): slave m2s, master s2m
     playout_offset_ns: np.ndarray  # D [ns]
     playout_target_ns: np.ndarray  # D* [ns]
+    # force reflection: master f_display_n, slave f_contact_n / f_ext_hat_n [N]
+    f_display_n: np.ndarray | None
+    f_contact_n: np.ndarray | None
+    f_ext_hat_n: np.ndarray | None
+    penetration_m: np.ndarray | None  # slave [m]
+    passivity_j: np.ndarray  # TDPA observer or wave channel energy [J] (NaN otherwise)
 
 
 class SimLog(NamedTuple):
@@ -295,15 +301,19 @@ class _Link:
 class _Columns:
     """The per-period columns :class:`SimLog` keeps, written through typed views."""
 
-    master: Any  # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m, playout offset, target
+    # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m, playout offset, target, f_display_n,
+    # passivity_j
+    master: Any
     _m: cython.double[:, ::1]
-    slave: Any  # q_rad, x_m, tau_nm, cmd_seq, cmd_pos, playout offset, target
+    # q_rad, x_m, tau_nm, cmd_seq, cmd_pos, playout offset, target, f_contact_n,
+    # f_ext_hat_n, penetration_m, passivity_j
+    slave: Any
     _s: cython.double[:, ::1]
 
     def __init__(self, n: int) -> None:
-        self.master = np.zeros((n, 14))
+        self.master = np.zeros((n, 17))
         self._m = self.master
-        self.slave = np.zeros((n, 10))
+        self.slave = np.zeros((n, 16))
         self._s = self.slave
 
     @cython.ccall
@@ -322,6 +332,8 @@ class _Columns:
         mv[k, 10], mv[k, 11] = m.x_ref_m
         mv[k, 12] = mp.offset_ns
         mv[k, 13] = mp.target_ns
+        mv[k, 14], mv[k, 15] = m.f_display_n
+        mv[k, 16] = m.passivity_j
         sv[k, 0], sv[k, 1] = s.q_rad
         sv[k, 2], sv[k, 3] = s.x_m
         sv[k, 4], sv[k, 5] = s.tau_nm
@@ -329,24 +341,31 @@ class _Columns:
         sv[k, 7] = s.cmd_pos
         sv[k, 8] = sp.offset_ns
         sv[k, 9] = sp.target_ns
+        sv[k, 10], sv[k, 11] = s.f_contact_n
+        sv[k, 12], sv[k, 13] = s.f_ext_hat_n
+        sv[k, 14] = s.penetration_m
+        sv[k, 15] = s.passivity_j
 
     def columns(self, n: int) -> tuple[Columns, Columns]:
         """The first ``n`` rows, as named columns."""
         m, s = self.master[:n], self.slave[:n]
-        no_slave = dict(tau_nm=None, cmd_seq=None, cmd_pos=None)
-        no_master = dict(p_e_rad=None, u_nm=None, q_ref_rad=None, x_ref_m=None)
+        no_slave = dict(tau_nm=None, cmd_seq=None, cmd_pos=None, f_contact_n=None,
+                        f_ext_hat_n=None, penetration_m=None)  # fmt: skip
+        no_master = dict(p_e_rad=None, u_nm=None, q_ref_rad=None, x_ref_m=None,
+                         f_display_n=None)  # fmt: skip
         return (
             Columns(
                 q_rad=m[:, 0:2].copy(), x_m=m[:, 2:4].copy(), p_e_rad=m[:, 4:6].copy(),
                 u_nm=m[:, 6:8].copy(), q_ref_rad=m[:, 8:10].copy(), x_ref_m=m[:, 10:12].copy(),
                 playout_offset_ns=m[:, 12].copy(), playout_target_ns=m[:, 13].copy(),
-                **no_slave,
+                f_display_n=m[:, 14:16].copy(), passivity_j=m[:, 16].copy(), **no_slave,
             ),
             Columns(
                 q_rad=s[:, 0:2].copy(), x_m=s[:, 2:4].copy(), tau_nm=s[:, 4:6].copy(),
                 cmd_seq=s[:, 6].astype(np.int64), cmd_pos=s[:, 7].copy(),
                 playout_offset_ns=s[:, 8].copy(), playout_target_ns=s[:, 9].copy(),
-                **no_master,
+                f_contact_n=s[:, 10:12].copy(), f_ext_hat_n=s[:, 12:14].copy(),
+                penetration_m=s[:, 14].copy(), passivity_j=s[:, 15].copy(), **no_master,
             ),
         )  # fmt: skip
 

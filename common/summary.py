@@ -11,7 +11,9 @@ from typing import Any
 
 from common.channel.spec import format_spec
 from common.metrics import (
+    contact_stable,
     delay_stats,
+    force_metrics,
     json_safe,
     playout_keys,
     playout_summary,
@@ -55,4 +57,20 @@ def summarize(result: SimResult) -> dict[str, Any]:
             playout_summary(log.m2s_playout, log.dt_s), playout_summary(log.s2m_playout, log.dt_s)
         )
     )
+    force = force_metrics(
+        dt_s=log.dt_s,
+        method=cfg.run.method,
+        f_display=m.f_display_n,
+        f_contact=s.f_contact_n,
+        f_hat=s.f_ext_hat_n,
+        penetration=s.penetration_m,
+        cmd_pos=s.cmd_pos,
+        hold_window_s=result.reference.hold_window_s,
+        passivity_m=m.passivity_j,
+        passivity_s=s.passivity_j,
+    )
+    summary.update(force, environment=cfg.environment.kind)
+    if cfg.environment.kind != "free":
+        summary["contact_force_target_n"] = cfg.reference.press_force_n
+        summary["stable"] = contact_stable(summary, force, not log.diverged)
     return json_safe(summary)

@@ -37,7 +37,7 @@ import zenoh
 
 from common.channel.models import DEFAULT_SPEC, delay_upper_bound_s
 from common.channel.spec import format_spec
-from common.config import METHODS, REFERENCES, Config, to_dict
+from common.config import METHODS, Config, to_dict
 from common.messages import Command, Feedback, MasterState, PlayoutState, keys, validate_pair
 from common.metrics import playout_summary
 from common.station.build import (
@@ -49,10 +49,11 @@ from common.station.build import (
 )
 from common.station.master import master_init, master_period
 from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
-from plumbing.files import load_config, load_profiles
+from plumbing.files import load_profiles
 from plumbing.station import (
     Channels,
     Station,
+    config_of,
     load_device,
     random_epoch,
     station_parser,
@@ -66,7 +67,6 @@ def build_parser() -> UserErrorParser:
     """Parser of ``teleop-master``."""
     p = station_parser(NAME, "Master station (Zenoh client).")
     p.add_argument("--method", choices=METHODS, help="controller (default: config, smo)")
-    p.add_argument("--reference", choices=REFERENCES, help="operator reference (default five)")
     p.add_argument(
         "--delay",
         default=DEFAULT_SPEC,
@@ -246,14 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
         validate_pair(args.pair)
         load_profiles(args.delay)
-        config = load_config(
-            args.config,
-            args.set,
-            robot=args.robot,
-            method=args.method,
-            reference=args.reference,
-            rate_hz=args.rate_hz,
-        )
+        config = config_of(args, method=args.method)
         client_config(args.connect, args.zenoh_config)
         zenoh.init_log_from_env_or("error")
         return run(args, config, args.delay)

@@ -30,6 +30,7 @@ from typing import Any
 
 import zenoh
 
+from common.config import ENVIRONMENTS, REFERENCES
 from common.errors import UserError
 from common.metrics import playout_summary
 from common.model.devices import Device, DeviceReading
@@ -73,6 +74,17 @@ def add_station_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint (default %(default)s)")
     p.add_argument("--pair", default="default", help="station pair name (default %(default)s)")
     p.add_argument("--robot", choices=("pantograph", "scara"), help="robot (default: config)")
+    p.add_argument(
+        "--environment",
+        choices=ENVIRONMENTS,
+        help="what the slave touches (default: config, free); both stations need it for "
+        "--reference press",
+    )
+    p.add_argument(
+        "--reference",
+        choices=REFERENCES,
+        help="operator reference (default: config, five); give both stations the same",
+    )
     p.add_argument("--record", required=True, help="MCAP file of all traffic and state")
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument(
@@ -142,6 +154,19 @@ class _ZenohConfigAction(argparse.Action):
                 raise UserError(f"--security: no {path} (run teleop-certs --stations {role},...)")
             namespace.security = str(values)
         namespace.zenoh_config = path
+
+
+def config_of(args: argparse.Namespace, **run: Any) -> Any:
+    """The station's configuration from its flags (``--environment`` is a ``--set``)."""
+    from plumbing.files import load_config  # noqa: PLC0415
+
+    sets = list(args.set)
+    if args.environment is not None:
+        sets.append(f"environment.kind={args.environment}")
+    return load_config(
+        args.config, sets, robot=args.robot, rate_hz=args.rate_hz, reference=args.reference,
+        **run,
+    )  # fmt: skip
 
 
 def random_epoch() -> int:

@@ -35,11 +35,11 @@ from common.metrics import playout_summary
 from common.station.build import period_ns, slave_params
 from common.station.slave import slave_init, slave_period
 from plumbing.cliargs import UserErrorParser, guarded, nonneg_float
-from plumbing.files import load_config
 from plumbing.realtime import Reporter
 from plumbing.station import (
     Channels,
     Station,
+    config_of,
     load_device,
     random_epoch,
     station_parser,
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> int:
         args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
         validate_pair(args.pair)
-        config = load_config(args.config, args.set, robot=args.robot, rate_hz=args.rate_hz)
+        config = config_of(args)
         client_config(args.connect, args.zenoh_config)  # validate before creating files
         zenoh.init_log_from_env_or("error")
         return run(args, config)

@@ -134,6 +134,9 @@ def hostile_command(rng: np.random.Generator, t_ns: int, last_seq: int, epoch: i
         kp_nm_per_rad=tuple(abs(v) for v in vec(rng, 100.0)),
         kd_nms_per_rad=vec(rng, 5.0),
         flags=int(rng.integers(0, 1 << 63)),
+        wave_u=vec(rng, 1.0),
+        wave_b=0.0,
+        energy_j=0.0,
     )
 
 
@@ -170,7 +173,9 @@ def _has_nan(msg) -> bool:
 
 
 def test_encode_rejects_out_of_range_fields():
-    good = Command(0, 1, 2, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (0.1, 0.1), 0)
+    good = Command(
+        0, 1, 2, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (0.1, 0.1), 0, (0.0, 0.0), 0.0, 0.0
+    )
     for bad in (
         {"seq": -1},
         {"seq": 1 << 64},
@@ -283,6 +288,9 @@ def test_slave_replay_and_reorder_are_judged_by_the_playout(sp):
         kp_nm_per_rad=(10.0, 10.0),
         kd_nms_per_rad=(1.0, 1.0),
         flags=0,
+        wave_u=(0.0, 0.0),
+        wave_b=0.0,
+        energy_j=0.0,
     )
     seqs = [1, 2, 3, 3, 2, 10, 4, 11]
     payloads = [Command(stamp_ns=T0, seq=s, **base).encode() for s in seqs]
@@ -370,6 +378,11 @@ def test_master_counts_every_hostile_feedback(mp, seed):
                 tau_nm=vec(rng, 2.0),
                 tau_dis_hat_nm=vec(rng, 2.0),
                 flags=int(rng.integers(0, 1 << 63)),
+                x_m=vec(rng, 1.0),
+                tau_ext_hat_nm=vec(rng, 1.0),
+                f_ext_hat_n=vec(rng, 10.0),
+                wave_v=vec(rng, 1.0),
+                energy_j=float(rng.choice([math.nan, 0.0, 1e300, -1.0])),
             )
             data = fb.encode()
         fb = decode_or_none(Feedback, data)

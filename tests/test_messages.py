@@ -37,6 +37,9 @@ GOLDEN_COMMAND = Command(
     kp_nm_per_rad=(100.0, 2.0),
     kd_nms_per_rad=(1.5, 0.0),
     flags=1,
+    wave_u=(0.0, 0.0),
+    wave_b=0.0,
+    energy_j=0.0,
 )
 # Hand-computed XCDR1 little endian (IEEE 754 doubles written out byte by byte).
 GOLDEN_COMMAND_HEX = (
@@ -55,6 +58,10 @@ GOLDEN_COMMAND_HEX = (
     "000000000000f83f"
     "0000000000000000"  # kd_nms_per_rad = 1.5, 0.0
     "0100000000000000"  # flags = 1
+    "0000000000000000"  # wave_u[0] = 0.0
+    "0000000000000000"  # wave_u[1] = 0.0
+    "0000000000000000"  # wave_b = 0.0
+    "0000000000000000"  # energy_j = 0.0
 )
 GOLDEN_COMMAND_SCHEMA = """\
 int64 stamp_ns
@@ -66,6 +73,9 @@ float64[2] dq_ref_rad_s
 float64[2] kp_nm_per_rad
 float64[2] kd_nms_per_rad
 uint64 flags
+float64[2] wave_u
+float64 wave_b
+float64 energy_j
 """
 
 

@@ -35,6 +35,9 @@ GOLDEN_COMMAND = Command(
     kp_nm_per_rad=(100.0, 2.0),
     kd_nms_per_rad=(1.5, 0.0),
     flags=1,
+    wave_u=(0.0, 0.0),
+    wave_b=0.0,
+    energy_j=0.0,
 )
 
 
@@ -336,7 +339,10 @@ WRITER = textwrap.dedent(
     from plumbing.realtime import install_shutdown_signals
     from plumbing.recorder import ThreadedRecorder
 
-    DATA = Command(-2, 7, 2, (1.0, -2.0), (0.5, 0.0), (0.25, -0.0), (100.0, 2.0), (1.5, 0.0), 1)
+    DATA = Command(
+        -2, 7, 2, (1.0, -2.0), (0.5, 0.0), (0.25, -0.0), (100.0, 2.0), (1.5, 0.0), 1, (0.0, 0.0),
+        0.0, 0.0,
+    )
     path, mode = sys.argv[1], sys.argv[2]
     stop = threading.Event()
     if mode != "kill":

@@ -63,6 +63,14 @@ def resolve_profiles(args: argparse.Namespace) -> tuple[ChannelProfile, ChannelP
     return m2s, s2m
 
 
+def environment_sets(args: argparse.Namespace) -> list[str]:
+    """``--set`` overrides plus ``--environment`` (an ``environment.kind`` override)."""
+    sets = list(args.set)
+    if getattr(args, "environment", None):
+        sets.append(f"environment.kind={args.environment}")
+    return sets
+
+
 def check_output(path: str | None, what: str) -> None:
     """An output file's directory must exist (checked before a long run, not after)."""
     if path is None:

@@ -1,11 +1,14 @@
 """``teleop-compare``: the paper's Section V comparison, every method on both robots.
 
 Every (robot, method) pair runs on the same seeded delay trace; ``DIR/compare.csv``,
-``DIR/compare.md`` and the figures are written.
+``DIR/compare.md`` and the figures are written. ``--contact`` runs the contact comparison
+instead: every method presses a wall and a soft object (``--reference press``) and
+``DIR/contact.csv``, ``DIR/contact.md`` and ``DIR/contact_forces_ROBOT.png`` are written.
 
 Usage::
 
     teleop-compare --out DIR [--robots pantograph,scara] [--methods smo,...] [--jobs N]
+                   [--contact]
 """
 
 from __future__ import annotations
@@ -26,6 +29,13 @@ from tools.cli import add_config_arguments, add_delay_arguments, resolve_profile
 
 PROG = "teleop-compare"
 COLUMNS = ("robot", "method", *SUMMARY_KEYS)
+CONTACT_COLUMNS = (
+    "robot", "environment", "method", "force_error_rms_n", "force_error_max_n",
+    "penetration_max_m", "contact_force_mean_n", "display_force_mean_n", "contact_losses",
+    "contact_losses_late", "rfob_error_rms_n", "passivity_min_j", "stable",
+)  # fmt: skip
+#: The contact comparison's default methods (the force-reflecting ones).
+CONTACT_METHODS = ("pf", "wave", "tdpa", "smo-fr")
 # The markdown table: the metrics, not the run's duration and wall time.
 TABLE_COLUMNS = tuple(c for c in COLUMNS if c not in ("sim_duration_s", "wall_s"))
 
@@ -39,11 +49,17 @@ def build_parser() -> UserErrorParser:
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--robots", default=",".join(ROBOTS), help="comma-separated robots")
-    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated")
+    p.add_argument("--methods", help="comma-separated (default: every method)")
     p.add_argument("--reference", choices=REFERENCES, default="five")
     add_delay_arguments(p)
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument(
+        "--contact",
+        action="store_true",
+        help="the contact comparison: every method presses a wall and a soft object "
+        f"(--reference press; default methods {','.join(CONTACT_METHODS)})",
+    )
     p.add_argument(
         "--jobs",
         type=positive_int,
@@ -71,18 +87,21 @@ def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[A
     from common.summary import summarize  # noqa: PLC0415
 
     robots = names(args.robots, ROBOTS, "robot")
-    methods = names(args.methods, METHODS, "method")
+    default = CONTACT_METHODS if args.contact else METHODS
+    methods = names(args.methods or ",".join(default), METHODS, "method")
     m2s, s2m = resolve_profiles(args)
+    environments = ("wall", "soft") if args.contact else (None,)
     configs = [
         load_config(
             args.config,
-            args.set,
+            [*args.set, *([f"environment.kind={env}"] if env else [])],
             robot=robot,
             method=method,
-            reference=args.reference,
+            reference="press" if args.contact else args.reference,
             seed=args.seed,
         )
         for robot in robots
+        for env in environments
         for method in methods
     ]
     if args.jobs == 1:
@@ -95,12 +114,12 @@ def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[A
     return [summarize(result) for result in results], results
 
 
-def format_table(rows: list[dict[str, Any]]) -> str:
+def format_table(rows: list[dict[str, Any]], columns: Sequence[str] = TABLE_COLUMNS) -> str:
     """Markdown table of the comparison."""
-    out = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
+    out = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
         cells = []
-        for c in TABLE_COLUMNS:
+        for c in columns:
             v = row.get(c)
             cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
         out.append("| " + " | ".join(cells) + " |")
@@ -115,6 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         rows, results = compare_rows(args)
+        if args.contact:
+            return _write_contact(args, out, rows, results)
         with (out / "compare.csv").open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
             writer.writeheader()
@@ -135,6 +156,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     return guarded(PROG, body)
+
+
+def _write_contact(args: argparse.Namespace, out: Path, rows: list, results: list) -> int:
+    """The contact comparison's files and table."""
+    with (out / "contact.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CONTACT_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    table = format_table(rows, CONTACT_COLUMNS)
+    (out / "contact.md").write_text(table + "\n")
+    if not args.no_plots:
+        from tools.plots import plot_contact_forces  # noqa: PLC0415
+
+        for robot in {r["robot"] for r in rows}:
+            plot_contact_forces(
+                [res for res in results if res.config.run.robot == robot],
+                out / f"contact_forces_{robot}.png",
+            )
+    print(f"{PROG}: contact, delay {rows[0]['delay_m2s']} each way, seed {args.seed}")
+    print(table)
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -31,10 +31,11 @@ from pathlib import Path
 from typing import Any
 
 from common.channel.models import DEFAULT_SPEC
-from common.config import METHODS, REFERENCES
+from common.config import ENVIRONMENTS, METHODS, REFERENCES
 from common.errors import UserError
 from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe
+from common.station.build import device_robot, reference_from_config
 from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
 from plumbing.files import load_config, load_profiles
 from plumbing.logread import decode_record, iter_records
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delay", default=DEFAULT_SPEC, help="profile SPEC or FILE.toml")
     p.add_argument("--method", choices=METHODS, default="smo")
     p.add_argument("--reference", choices=REFERENCES, default="five")
+    p.add_argument(
+        "--environment", choices=ENVIRONMENTS, default="free", help="what the slave touches"
+    )
     p.add_argument("--robot", choices=("pantograph", "scara"), default="pantograph")
     p.add_argument("--listen", default=DEFAULT_LISTEN, help="relay endpoint")
     p.add_argument("--pair", default="default")
@@ -263,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
         "block",
     ]
     common = ["--connect", args.listen, "--pair", args.pair, "--robot", args.robot]
+    common += ["--environment", args.environment, "--reference", args.reference]
     for s in args.set:
         common += ["--set", s]
     if args.rt_priority > 0:
@@ -280,8 +285,6 @@ def run(args: argparse.Namespace) -> int:
         str(out / "master.mcap"),
         "--method",
         args.method,
-        "--reference",
-        args.reference,
         "--delay",
         args.delay,
         "--wait-for-slave-s",
@@ -368,7 +371,12 @@ def main(argv: list[str] | None = None) -> int:
         validate_endpoint(args.listen)
         validate_pair(args.pair)
         load_profiles(args.delay)
-        load_config(args.config, args.set)
+        # validate the whole configuration (the press reference needs its object) here
+        config = load_config(
+            args.config, [*args.set, f"environment.kind={args.environment}"], robot=args.robot,
+            method=args.method, reference=args.reference,
+        )  # fmt: skip
+        reference_from_config(config, device_robot(config, "master"))
         return run(args)
 
     return guarded(NAME, body)

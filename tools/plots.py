@@ -139,7 +139,88 @@ def plot_run(result: SimResult, out_dir: Path, prefix: str = "") -> list[Path]:
         _save(_errors_figure(result, title), out_dir / f"{prefix}errors.png"),
         _save(_delays_figure(result, title), out_dir / f"{prefix}delays.png"),
         _save(_playout_figure(result, title), out_dir / f"{prefix}playout.png"),
+        *(
+            [_save(_force_figure(result, title), out_dir / f"{prefix}force.png")]
+            if _has_force(result)
+            else []
+        ),
     ]
+
+
+def _has_force(result: SimResult) -> bool:
+    """An object to touch, or a force-reflecting method."""
+    from common.control.controllers import FORCE_METHODS  # noqa: PLC0415
+
+    cfg = result.config
+    return cfg.environment.kind != "free" or cfg.run.method in FORCE_METHODS
+
+
+def _draw_forces(axes: Sequence[Axes], result: SimResult, label: str = "") -> None:
+    """Displayed vs contact force, penetration and energy of one run, on three axes."""
+    log = result.log
+    n = _n_valid(result)
+    t = log.t_s[:n]
+    m, s = log.master, log.slave
+    ax_f, ax_p, ax_e = axes
+    tag = f" ({label})" if label else ""
+    ax_f.plot(t, np.hypot(*s.f_contact_n[:n].T), "-", color=SLAVE_COLOR, lw=1.4,
+              label=f"contact at the slave{tag}")  # fmt: skip
+    ax_f.plot(t, np.hypot(*m.f_display_n[:n].T), "--", color=MASTER_COLOR, lw=1.2,
+              label=f"displayed at the master{tag}")  # fmt: skip
+    ax_f.plot(t, np.hypot(*s.f_ext_hat_n[:n].T), ":", color="0.3", lw=1.0,
+              label="slave's estimate (sent back)")  # fmt: skip
+    ax_f.set_ylabel("|force| [N]", fontsize="small")
+    ax_f.legend(loc="best", fontsize="x-small")
+    ax_p.plot(t, 1e3 * np.nan_to_num(s.penetration_m[:n]), color=SLAVE_COLOR, lw=1.2)
+    ax_p.set_ylabel("penetration [mm]", fontsize="small")
+    pm, ps = m.passivity_j[:n], s.passivity_j[:n]
+    if np.isfinite(pm).any() or np.isfinite(ps).any():
+        ax_e.plot(t, pm, color=MASTER_COLOR, lw=1.2, label="master port")
+        ax_e.plot(t, ps, color=SLAVE_COLOR, lw=1.2, label="slave port")
+        ax_e.legend(loc="best", fontsize="x-small")
+    else:
+        _note(ax_e, "no energy observer (pf, smo-fr)")
+    ax_e.set_ylabel("energy [J]", fontsize="small")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+
+
+def _force_figure(result: SimResult, title: str) -> Figure:
+    fig = _figure(8.0, 7.0)
+    axes = fig.subplots(3, 1, sharex=True)
+    _draw_forces(axes, result)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"Force reflection\n{title}", fontsize="medium")
+    return fig
+
+
+def plot_contact_forces(results: Sequence[SimResult], path: Path) -> Path:
+    """The contact comparison: displayed vs contact force per (object, method) [N]."""
+    envs = list(dict.fromkeys(r.config.environment.kind for r in results))
+    methods = list(dict.fromkeys(r.config.run.method for r in results))
+    fig = _figure(3.2 * len(methods) + 1.0, 2.6 * len(envs) + 1.0)
+    axes = np.atleast_2d(fig.subplots(len(envs), len(methods), sharex=True, squeeze=False))
+    for result in results:
+        i = envs.index(result.config.environment.kind)
+        j = methods.index(result.config.run.method)
+        ax = axes[i][j]
+        log = result.log
+        n = _n_valid(result)
+        ax.plot(log.t_s[:n], np.hypot(*log.slave.f_contact_n[:n].T), "-", color=SLAVE_COLOR,
+                lw=1.2, label="contact")  # fmt: skip
+        ax.plot(log.t_s[:n], np.hypot(*log.master.f_display_n[:n].T), "--", color=MASTER_COLOR,
+                lw=1.0, label="displayed")  # fmt: skip
+        ax.axhline(result.config.reference.press_force_n, color="0.5", lw=0.6, ls=":")
+        ax.set_title(f"{result.config.run.method}, {envs[i]}", fontsize="small")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].legend(loc="best", fontsize="x-small")
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    for row in axes:
+        row[0].set_ylabel("|force| [N]")
+    spec = format_spec(results[0].profiles[0]) if results else ""
+    fig.suptitle(f"Pressing under {spec} each way (dotted: the hand's target)", fontsize="medium")
+    return _save(fig, path)
 
 
 def draw_playout(

@@ -18,13 +18,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.config import METHODS, REFERENCES, ROBOTS
+from common.config import ENVIRONMENTS, METHODS, REFERENCES, ROBOTS
 from plumbing.cliargs import UserErrorParser, guarded, nonneg_int, positive_float
 from plumbing.files import load_config
 from tools.cli import (
     add_config_arguments,
     add_delay_arguments,
     check_output,
+    environment_sets,
     format_summary,
     resolve_profiles,
 )
@@ -42,6 +43,9 @@ def build_parser() -> UserErrorParser:
     p.add_argument("--robot", choices=ROBOTS, help="default pantograph")
     p.add_argument("--method", choices=METHODS, help="default smo (the paper)")
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
+    p.add_argument(
+        "--environment", choices=ENVIRONMENTS, help="what the slave touches (default free)"
+    )
     add_delay_arguments(p)
     p.add_argument("--seed", type=nonneg_int, help="random seed of the channel (default 0)")
     p.add_argument(
@@ -63,7 +67,7 @@ def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     """
     config = load_config(
         args.config,
-        args.set,
+        environment_sets(args),
         robot=args.robot,
         method=args.method,
         reference=args.reference,

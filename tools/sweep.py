@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from common.channel.spec import describe, profile_from_dict
-from common.config import METHODS, REFERENCES, ROBOTS
+from common.config import ENVIRONMENTS, METHODS, REFERENCES, ROBOTS
 from common.errors import UserError
 from plumbing.cliargs import UserErrorParser, guarded, positive_float, positive_int
 from plumbing.files import read_text
@@ -159,6 +159,7 @@ def build_parser() -> UserErrorParser:
     p.add_argument("--seeds", default="0", help="comma list of seeds (default 0)")
     p.add_argument("--robot", choices=ROBOTS, default="pantograph", help="default pantograph")
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
+    p.add_argument("--environment", choices=ENVIRONMENTS, help="what the slave touches")
     p.add_argument("--duration-s", type=positive_float, help="simulated time per case")
     p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
     p.add_argument(
@@ -201,6 +202,8 @@ def cases_of(args: argparse.Namespace) -> list[Case]:
     for spec in args.delays:
         m2s, s2m = profiles_of(spec)
         profiles[spec] = (describe(m2s), describe(s2m))
+    if args.environment:
+        args.set = [*args.set, f"environment.kind={args.environment}"]
     text = read_text(args.config, "config file") if args.config else None
     source = str(args.config) if args.config else "config"
     for m in methods:  # every --set and the file are checked before the first case runs

@@ -46,6 +46,18 @@ from typing import Any, NamedTuple
 
 import cython
 
+from common.control.force import (
+    NO_FEEDBACK_FORCE,
+    NO_SURFACE,
+    FeedbackForce,
+    SurfaceEstimate,
+    damping_for,
+    joint_torque,
+    surface_force,
+    surface_update,
+    tdpa_port,
+    wave_master,
+)
 from common.control.smo import (
     SmoParams,
     SmoState,
@@ -56,9 +68,14 @@ from common.control.smo import (
 )
 from common.errors import UserError
 from common.messages import COMMAND_FLAG_SLAVE_DOB as FLAG_SLAVE_DOB
+from common.messages import COMMAND_FLAG_SLAVE_RFOB as FLAG_SLAVE_RFOB
+from common.messages import COMMAND_FLAG_TDPA as FLAG_TDPA
+from common.messages import COMMAND_FLAG_WAVE as FLAG_WAVE
 from common.records import ZERO, Int, Pair
 
-METHODS = ("smo", "smo-dc", "pd", "plike", "cdob")
+METHODS = ("smo", "smo-dc", "pd", "plike", "cdob", "pf", "wave", "tdpa", "smo-fr")
+#: The force-reflecting methods (docs/force.md): the slave reports the environment's force.
+FORCE_METHODS = ("pf", "wave", "tdpa", "smo-fr")
 
 
 class Gains(NamedTuple):
@@ -91,6 +108,10 @@ class ControlInput:
     fb_seq: Int = -1  # seq of the newest feedback received (-1: none yet)
     # how far the feedback playout moved this period [periods] (0 while it holds)
     fb_advance: float = 1.0
+    # the force-reflection part of the feedback played now
+    force: FeedbackForce = NO_FEEDBACK_FORCE
+    # the operator's torque on the master joints, J^T F_h (measured) [N m]
+    tau_hand: Pair = ZERO
 
 
 @cython.dataclasses.dataclass
@@ -106,6 +127,10 @@ class ControlOutput:
     tau_master: Pair  # torque on the master device, besides its DOB [N m]
     p_est: Pair  # the slave position estimate the law used [rad]
     w_est: Pair  # the slave velocity estimate the law used [rad/s]
+    wave_u: Pair = ZERO  # wave: the wave variable sent
+    wave_b: float = 0.0  # wave: its impedance [N m s/rad]
+    energy_j: float = 0.0  # TDPA: energy into the network at the master so far [J]
+    passivity_j: float = math.nan  # TDPA: the master's observer; wave: channel energy in [J]
 
 
 @cython.dataclasses.dataclass
@@ -119,6 +144,9 @@ class ControllerState:
     history: list | None
     # cdob: network-disturbance estimate, its model response (p, w), last u, last w_d
     cdob: tuple | None
+    # wave: (channel energy in, filtered v); tdpa: (E_in, E_out, E_PC); smo-fr: the
+    # SurfaceEstimate
+    port: Any = None
 
 
 @cython.ccall
@@ -156,6 +184,12 @@ class Controller:
     cdob_cutoff_rad_s: float
     cdob_pole: float
     cdob_zoh: tuple
+    contact_gains: Any  # pf, wave, tdpa: the slave's position PD (Gains)
+    local_gains: Any  # smo-fr: the slave's PD on the prediction (Gains)
+    wave_b: float  # wave impedance [N m s/rad]
+    wave_pole: float  # exp(-2 pi f Ts) of the master's wave low-pass [-]
+    model: Any  # smo-fr: the slave's model (kinematics of the predicted handle)
+    surface_limits: tuple  # smo-fr: (threshold [N], k_min, k_max [N/m], rate [m/period])
 
     def __init__(
         self,
@@ -171,6 +205,12 @@ class Controller:
         plike_b: Pair = ZERO,
         plike_use_dob: bool = False,
         cdob_cutoff_rad_s: float = 100.0,
+        contact_gains: Gains | None = None,
+        local_gains: Gains | None = None,
+        wave_b: float = 0.0,
+        wave_pole: float = 0.0,
+        model: Any = None,
+        surface_limits: tuple = (0.02, 50.0, 3000.0, 5e-5),
     ) -> None:
         if method not in METHODS:
             raise UserError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
@@ -187,6 +227,12 @@ class Controller:
         self.cdob_cutoff_rad_s = cdob_cutoff_rad_s
         self.cdob_pole = math.exp(-cdob_cutoff_rad_s * dt_s)
         self.cdob_zoh = tuple(zoh_coefficients(J_nom[i], b_nom[i], dt_s) for i in (0, 1))
+        self.contact_gains = contact_gains if contact_gains is not None else gains
+        self.local_gains = local_gains if local_gains is not None else gains
+        self.wave_b = wave_b
+        self.wave_pole = wave_pole
+        self.model = model
+        self.surface_limits = surface_limits
 
     @property
     def uses_master_dob(self) -> bool:
@@ -208,17 +254,23 @@ class Controller:
             d["cdob_cutoff_rad_s"] = self.cdob_cutoff_rad_s
         if self.smo is not None:
             d |= {"smo_c": self.smo.slope_c, "smo_k": list(self.smo.K)}
+        if self.method in ("pf", "wave", "tdpa"):
+            d |= {"slave_kp": list(self.contact_gains.kp), "slave_kd": list(self.contact_gains.kd)}
+        if self.method == "wave":
+            d["wave_b"] = self.wave_b
         return d
 
     def init(self, q0: Pair) -> ControllerState:
         """State at rest, assuming the slave starts where the master does (paper, section V)."""
         q0 = (float(q0[0]), float(q0[1]))
-        smo_state = smo_init(q0) if self.method in ("smo", "smo-dc") else None
+        m = self.method
+        smo_state = smo_init(q0) if m in ("smo", "smo-dc", "smo-fr") else None
         history = None
-        if self.method == "smo-dc":
+        if m == "smo-dc":
             history = [(q0[0], q0[1], 0.0, 0.0)] * self.history_len
-        cdob = (ZERO, ZERO, ZERO, ZERO, ZERO) if self.method == "cdob" else None
-        return ControllerState(smo=smo_state, aligned=False, history=history, cdob=cdob)
+        cdob = (ZERO, ZERO, ZERO, ZERO, ZERO) if m == "cdob" else None
+        port = {"wave": (0.0, 0.0, 0.0), "tdpa": (0.0, 0.0, 0.0), "smo-fr": NO_SURFACE}.get(m)
+        return ControllerState(smo=smo_state, aligned=False, history=history, cdob=cdob, port=port)
 
     def _align(self, state: ControllerState, p_d: Pair) -> ControllerState:
         """Take the SMO's unknown initial position from the first measurement.
@@ -233,7 +285,7 @@ class Controller:
         history = state.history
         if history is not None:
             history[:] = [(h[0] + d0, h[1] + d1, h[2], h[3]) for h in history]
-        return ControllerState(smo_state, True, history, state.cdob)
+        return ControllerState(smo_state, True, history, state.cdob, state.port)
 
     @cython.ccall
     def _corrected(self, s: SmoState, inp: ControlInput, h: tuple, age_s: float) -> tuple:
@@ -258,35 +310,127 @@ class Controller:
         return (p_out[0], p_out[1]), (w_out[0], w_out[1])
 
     @cython.ccall
+    def _smo_step(self, state: ControllerState, inp: ControlInput) -> tuple:
+        """smo, smo-dc and smo-fr (docs/method.md, docs/force.md)."""
+        kp, kd = self.gains
+        q_m, dq_m = inp.q_m, inp.dq_m
+        m = self.method
+        if not state.aligned and inp.fb_seq >= 0:
+            state = self._align(state, inp.p_d)
+        s = state.smo
+        p_est, w_est = s.p_e, s.w_e
+        if m == "smo-dc":
+            hist = state.history
+            n = self.history_len
+            hist[inp.k % n] = (s.p_e[0], s.p_e[1], s.w_e[0], s.w_e[1])
+            pos: float = inp.fb_cmd_pos
+            if pos >= 0.0 and inp.k - pos < n - 1:
+                h = _history_at(hist, pos, n)
+                p_est, w_est = self._corrected(s, inp, h, (inp.k - pos) * self.dt_s)
+        u = (
+            kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
+            kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
+        )
+        port = state.port
+        model_u = u
+        tau_master = ZERO
+        flags = FLAG_SLAVE_DOB
+        q_ref, dq_ref, kp_s, kd_s = ZERO, ZERO, ZERO, ZERO
+        if m == "smo-fr":
+            # The operator's torque goes forward (the same nominal slave then moves as the
+            # master does); the environment, estimated from the delayed feedback, acts on
+            # the predicted slave and is displayed to the operator at once.
+            u = (u[0] + inp.tau_hand[0], u[1] + inp.tau_hand[1])
+            model = self.model
+            x0, x1, j11, j12, j21, j22 = model.handle_floats(p_est[0], p_est[1])
+            e0, e1, k11, k12, k21, k22 = model.handle_floats(s.p_e[0], s.p_e[1])
+            est: SurfaceEstimate = port
+            if inp.fb_advance > 0.0:
+                lim = self.surface_limits
+                est = surface_update(est, inp.force.x_m, inp.force.f_ext_hat_n, (x0, x1),
+                                     (e0, e1), lim[0], lim[1], lim[2], lim[3])  # fmt: skip
+            port = est
+            tau_master = joint_torque((j11, j12, j21, j22), surface_force(est, x0, x1))
+            tau_model = joint_torque((k11, k12, k21, k22), surface_force(est, e0, e1))
+            model_u = (u[0] + tau_model[0], u[1] + tau_model[1])
+            flags = FLAG_SLAVE_RFOB
+            # The slave also follows the prediction locally (its own stiffness and damping
+            # in contact, where the torque alone would bounce it off): the prediction is
+            # where the model, environment included, says it is when this command applies.
+            q_ref, dq_ref = s.p_e, s.w_e
+            kp_s, kd_s = self.local_gains
+        new = ControllerState(
+            smo_step(self.smo, s, model_u, inp.p_d, inp.w_d, inp.fb_advance),
+            state.aligned,
+            state.history,
+            None,
+            port,
+        )
+        return new, ControlOutput(u, q_ref, dq_ref, kp_s, kd_s, flags, tau_master, p_est, w_est)
+
+    @cython.ccall
+    def _contact_step(self, state: ControllerState, inp: ControlInput) -> tuple:
+        """pf, wave and tdpa: position forward, the slave's force (or wave) back."""
+        q_m, dq_m = inp.q_m, inp.dq_m
+        kp_s, kd_s = self.contact_gains
+        fb = inp.force
+        m = self.method
+        dt = self.dt_s
+        if m == "pf":
+            # display the slave's environment torque as it arrives, nothing else
+            return state, ControlOutput(
+                ZERO, q_m, dq_m, kp_s, kd_s, FLAG_SLAVE_RFOB, fb.tau_ext_hat_nm, inp.p_d,
+                inp.w_d,
+            )  # fmt: skip
+        if m == "wave":
+            b = self.wave_b
+            # the received wave, scaled by sqrt(playout rate) (no energy from a warped delay)
+            g: float = math.sqrt(inp.fb_advance) if inp.fb_advance > 0.0 else 0.0
+            a_f: float = self.wave_pole
+            prev = state.port
+            # low-passed like the slave's (|H| <= 1: still passive), against reflections
+            v = (
+                a_f * prev[1] + (1.0 - a_f) * g * fb.wave_v[0],
+                a_f * prev[2] + (1.0 - a_f) * g * fb.wave_v[1],
+            )
+            f_m, u_m = wave_master(b, v, dq_m)
+            energy: float = prev[0] + dt * (f_m[0] * dq_m[0] + f_m[1] * dq_m[1])
+            new = ControllerState(
+                state.smo, state.aligned, state.history, state.cdob, (energy, v[0], v[1])
+            )
+            return new, ControlOutput(
+                ZERO, q_m, ZERO, kp_s, kd_s, FLAG_SLAVE_RFOB | FLAG_WAVE, (-f_m[0], -f_m[1]),
+                inp.p_d, inp.w_d, u_m, b, 0.0, energy,
+            )  # fmt: skip
+        # tdpa: the P-F display, passivated at the master (impedance PC)
+        e_in, e_out, e_pc = state.port
+        disp = fb.tau_ext_hat_nm
+        e_in, e_out, w, dissipate = tdpa_port(
+            (-disp[0], -disp[1]), dq_m, e_in, e_out, e_pc, fb.energy_j, dt
+        )
+        if dissipate > 0.0:
+            alpha: float = damping_for(dissipate, dq_m, dt)
+            disp = (disp[0] - alpha * dq_m[0], disp[1] - alpha * dq_m[1])
+            e_pc += dissipate
+            w = 0.0
+        new = ControllerState(
+            state.smo, state.aligned, state.history, state.cdob, (e_in, e_out, e_pc)
+        )
+        return new, ControlOutput(
+            ZERO, q_m, dq_m, kp_s, kd_s, FLAG_SLAVE_RFOB | FLAG_TDPA, disp, inp.p_d, inp.w_d,
+            ZERO, 0.0, e_in, w,
+        )  # fmt: skip
+
+    @cython.ccall
     def step(self, state: ControllerState, inp: ControlInput) -> tuple:
         """One master period: the command for the slave and the master-side torque."""
         kp, kd = self.gains
         q_m, dq_m = inp.q_m, inp.dq_m
         m = self.method
-        if m in ("smo", "smo-dc"):
-            if not state.aligned and inp.fb_seq >= 0:
-                state = self._align(state, inp.p_d)
-            s = state.smo
-            p_est, w_est = s.p_e, s.w_e
-            if m == "smo-dc":
-                hist = state.history
-                n = self.history_len
-                hist[inp.k % n] = (s.p_e[0], s.p_e[1], s.w_e[0], s.w_e[1])
-                pos: float = inp.fb_cmd_pos
-                if pos >= 0.0 and inp.k - pos < n - 1:
-                    h = _history_at(hist, pos, n)
-                    p_est, w_est = self._corrected(s, inp, h, (inp.k - pos) * self.dt_s)
-            u = (
-                kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
-                kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
-            )
-            new = ControllerState(
-                smo_step(self.smo, s, u, inp.p_d, inp.w_d, inp.fb_advance),
-                state.aligned,
-                state.history,
-                None,
-            )
-            return new, ControlOutput(u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est)
+        if m in ("smo", "smo-dc", "smo-fr"):
+            return self._smo_step(state, inp)
+        if m in ("pf", "wave", "tdpa"):
+            return self._contact_step(state, inp)
         if m == "pd":
             u = (
                 kp[0] * (q_m[0] - inp.p_d[0]) + kd[0] * (dq_m[0] - inp.w_d[0]),
@@ -334,7 +478,7 @@ class Controller:
             (d_hat[0], d_hat[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u,
             (inp.w_d[0], inp.w_d[1]),
         )  # fmt: skip
-        return ControllerState(None, False, None, cd), ControlOutput(
+        return ControllerState(None, False, None, cd, None), ControlOutput(
             u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est
         )
 
@@ -356,6 +500,12 @@ def make_controller(
     plike_damping_margin: float = 1.5,
     plike_use_dob: bool = False,
     cdob_cutoff_rad_s: float = 100.0,
+    contact_omega_n_rad_s: float = 100.0,
+    local_omega_n_rad_s: float = 30.0,
+    wave_impedance_scale: float = 3.0,
+    wave_filter_hz: float = 5.0,
+    model: Any = None,
+    surface_limits: tuple = (0.02, 50.0, 3000.0, 0.05),
 ) -> Controller:
     """Build a controller by name with the tuning rules of this module's docstring.
 
@@ -375,6 +525,13 @@ def make_controller(
         plike_damping_margin: B over the stability bound K (T1_max + T2_max) / 2. [-]
         plike_use_dob: run the DOBs with P-like too.
         cdob_cutoff_rad_s: CDOB low-pass cut-off. [rad/s]
+        contact_omega_n_rad_s: the slave's position PD of pf, wave and tdpa. [rad/s]
+        local_omega_n_rad_s: smo-fr's slave PD on the prediction. [rad/s]
+        wave_impedance_scale: wave impedance over that PD's damping. [-]
+        wave_filter_hz: cut-off of the low-pass on the received waves. [Hz]
+        model: smo-fr: the slave's model (its handle kinematics).
+        surface_limits: smo-fr: contact threshold [N], stiffness range [N/m] and the
+            rendered surface's speed limit [m/s].
 
     Raises:
         UserError: unknown method, or P-like's damping condition violated.
@@ -383,7 +540,7 @@ def make_controller(
         raise UserError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
     gains = pd_gains(J_nom, omega_n_rad_s, zeta)
     smo = None
-    if method in ("smo", "smo-dc"):
+    if method in ("smo", "smo-dc", "smo-fr"):
         K = (smo_k_per_inertia * J_nom[0], smo_k_per_inertia * J_nom[1])
         smo = smo_params(J_nom, b_nom, smo_slope_c, K, smo_boundary_layer, dt_s, smo_switching_sign)
     plike_k = plike_b = ZERO
@@ -399,6 +556,10 @@ def make_controller(
                     "raise plike.damping_margin above 1"
                 )
     history_len = max(2, round(smo_history_s / dt_s)) if method == "smo-dc" else 0
+    contact = pd_gains(J_nom, contact_omega_n_rad_s, 1.0)
+    if method == "smo-fr" and model is None:
+        raise UserError("smo-fr needs the slave's model")
+    threshold, k_min, k_max, rate_m_s = surface_limits
     return Controller(
         method,
         J_nom=J_nom,
@@ -411,4 +572,10 @@ def make_controller(
         plike_b=plike_b,
         plike_use_dob=plike_use_dob,
         cdob_cutoff_rad_s=cdob_cutoff_rad_s,
+        contact_gains=contact,
+        local_gains=pd_gains(J_nom, local_omega_n_rad_s, 1.0),
+        wave_b=wave_impedance_scale * max(contact.kd),
+        wave_pole=math.exp(-2.0 * math.pi * wave_filter_hz * dt_s),
+        model=model,
+        surface_limits=(threshold, k_min, k_max, rate_m_s * dt_s),
     )

@@ -8,6 +8,11 @@ joint space through the robot's inverse kinematics:
   profile (a hand slows down at corners), then a final hold.
 * ``circle``: one lap of a circle with a minimum-jerk phase, then a hold.
 * ``step``: handle steps between four points (each smoothed over 0.3 s), then a hold.
+* ``press``: the contact task. From the workspace centre the hand approaches a surface along
+  its normal, moves its intended position past it so that its spring asks for the target
+  force once the handle rests on the surface, holds, and retracts to the start, then holds
+  still. The hand's intended position is the reference; what it feels comes through the
+  master (:mod:`common.control.operator`).
 
 The operator's hand (:mod:`common.control.operator`) pulls the master handle along the
 reference.
@@ -44,6 +49,8 @@ class Reference(NamedTuple):
     dx_m_s: np.ndarray  # (N, 2) handle velocity [m/s]
     q_rad: np.ndarray  # (N, 2) joint angles through IK [rad]
     motion_end_s: float  # time the final hold starts [s]
+    # press: the time span in which the hand holds its press [s] (NaN, NaN otherwise)
+    hold_window_s: tuple = (math.nan, math.nan)
 
     @property
     def duration_s(self) -> float:
@@ -115,6 +122,54 @@ def _sample_strokes(
     return x, dx
 
 
+class Press(NamedTuple):
+    """The press task: where the surface is and what the hand asks of it."""
+
+    point_m: tuple[float, float]  # a point of the surface [m]
+    normal: tuple[float, float]  # its outward unit normal [-]
+    depth_m: float  # the intended position beyond the surface, target force / K_h [m]
+    speed_m_s: float  # approach and retract speed [m/s]
+    press_s: float  # time to move the intended position from the surface to its depth [s]
+    hold_s: float  # time the press is held [s]
+
+
+def press_path(
+    press: Press, start: np.ndarray, t: np.ndarray, lead_s: float
+) -> tuple[np.ndarray, np.ndarray, float, tuple[float, float]]:
+    """The press task's intended positions and velocities at times ``t``.
+
+    Returns:
+        ``(x, dx, motion_end_s, hold_window_s)``.
+    """
+    n = np.asarray(press.normal, dtype=float)
+    gap = float(-n @ (np.asarray(press.point_m) - start))  # start to surface along -n
+    if gap <= 0.0:
+        raise UserError("the press starts inside the object: move the surface or its normal")
+    approach_s = gap / press.speed_m_s
+    back_s = (gap + press.depth_m) / press.speed_m_s
+    # distance travelled along -n at each phase boundary
+    phases = [
+        (lead_s, 0.0),
+        (lead_s + approach_s, gap),
+        (lead_s + approach_s + press.press_s, gap + press.depth_m),
+        (lead_s + approach_s + press.press_s + press.hold_s, gap + press.depth_m),
+        (lead_s + approach_s + press.press_s + press.hold_s + back_s, 0.0),
+    ]
+    d = np.zeros_like(t)
+    dd = np.zeros_like(t)
+    for (t0, d0), (t1, d1) in zip(phases, phases[1:], strict=False):
+        if t1 <= t0:
+            continue
+        s, ds = minimum_jerk((t - t0) / (t1 - t0))
+        active = t >= t0
+        d[active] = d0 + s[active] * (d1 - d0)
+        dd[active] = ds[active] * (d1 - d0) / (t1 - t0)
+    x = start[None, :] - d[:, None] * n[None, :]
+    dx = -dd[:, None] * n[None, :]
+    hold = (phases[2][0], phases[3][0])
+    return x, dx, phases[-1][0], hold
+
+
 def make_reference(
     kind: str,
     robot: object,
@@ -125,6 +180,7 @@ def make_reference(
     hold_s: float = 6.0,
     scale: float = 1.0,
     max_samples: int | None = None,
+    press: Press | None = None,
 ) -> Reference:
     """Sample a reference for ``robot`` (needs ``workspace_box_m`` and ``inverse_kinematics``).
 
@@ -138,6 +194,7 @@ def make_reference(
         scale: size relative to the default (fills 60 % of the workspace box height). [-]
         max_samples: sample only the first this many (a run shorter than the reference);
             each sample is computed on its own, so they equal those of the whole reference.
+        press: the press task (``kind`` "press"; its duration replaces ``draw_s``).
 
     Raises:
         UserError: unknown kind, or a point outside the reachable workspace.
@@ -145,6 +202,13 @@ def make_reference(
     x_min, x_max, y_min, y_max = robot.workspace_box_m
     cx, cy = 0.5 * (x_min + x_max), 0.5 * (y_min + y_max)
     size = _SHAPE_FILL * scale * min(y_max - y_min, x_max - x_min)
+    hold_window = (math.nan, math.nan)
+    if kind == "press":
+        if press is None:
+            raise UserError("the press reference needs a surface ([environment] kind wall or soft)")
+        start = np.array([cx, cy])
+        _, _, motion_end, hold_window = press_path(press, start, np.zeros(1), lead_s)
+        draw_s = motion_end - lead_s
     n = int(round((lead_s + draw_s + hold_s) / dt_s)) + 1
     if max_samples is not None:
         n = max(1, min(n, max_samples))
@@ -173,7 +237,9 @@ def make_reference(
             delta = targets[i] - targets[i - 1]
             x[active] = targets[i - 1] + s[active, None] * delta
             dx[active] = ds[active, None] * delta / _STEP_RAMP_S
+    elif kind == "press":
+        x, dx, _, _ = press_path(press, start, t, lead_s)
     else:
-        raise UserError(f"unknown reference '{kind}' (choose from five, circle, step)")
+        raise UserError(f"unknown reference '{kind}' (choose from five, circle, step, press)")
     q = robot.inverse_kinematics_batch(x)
-    return Reference(kind, dt_s, x, dx, q, lead_s + draw_s)
+    return Reference(kind, dt_s, x, dx, q, lead_s + draw_s, hold_window)

@@ -26,10 +26,14 @@ import cython
 import numpy as np
 
 from common.control.operator import HandParams, hand_force
+from common.model.environment import FREE, EnvironmentParams, contact
 from common.model.robots import Robot
 from common.records import ZERO, Int, Pair
 
 NAN_PAIR: Pair = (math.nan, math.nan)
+NAN_JACOBIAN = (math.nan, math.nan, math.nan, math.nan)
+#: Nothing to touch.
+FREE_SPACE = EnvironmentParams(FREE, (0.0, 0.0), (0.0, 1.0), 0.0, 0.0)
 
 
 @cython.dataclasses.dataclass
@@ -46,6 +50,10 @@ class DeviceReading:
     # What the simulated operator intends (NaN where nobody knows, e.g. a real hand). [m]
     x_target_m: Pair
     q_target_rad: Pair  # the same in joint space [rad]
+    # Handle Jacobian J(q), (J11, J12, J21, J22), handle velocity = J dq. [m/rad]
+    jacobian: tuple = NAN_JACOBIAN
+    # How deep the handle is in the environment (simulated slave; NaN if unknown). [m]
+    contact_depth_m: float = math.nan
 
 
 class Device(Protocol):
@@ -103,6 +111,8 @@ class SimulatedDevice:
     dt_s: float
     disturbance: Any
     disturbed: bool
+    environment: EnvironmentParams
+    depth: float  # penetration at the last read [m]
     k: Int  # periods integrated so far
     q0: float  # joint state [rad], [rad/s]
     q1: float
@@ -112,12 +122,19 @@ class SimulatedDevice:
     f1: float
 
     def __init__(
-        self, robot: Robot, dt_s: float, q0: Pair, disturbance: Disturbance = NO_DISTURBANCE
+        self,
+        robot: Robot,
+        dt_s: float,
+        q0: Pair,
+        disturbance: Disturbance = NO_DISTURBANCE,
+        environment: EnvironmentParams = FREE_SPACE,
     ) -> None:
         self.robot = robot
         self.dt_s = dt_s
         self.disturbance = disturbance
         self.disturbed = disturbance.active
+        self.environment = environment
+        self.depth = 0.0
         self.k = 0
         self.q0 = float(q0[0])
         self.q1 = float(q0[1])
@@ -128,16 +145,32 @@ class SimulatedDevice:
 
     @cython.ccall
     def read(self) -> DeviceReading:
-        """Joint state and handle position now (no external force on a bare robot)."""
-        q = (self.q0, self.q1)
+        """Joint state, handle and the environment's force on it now (held over the period).
+
+        The contact force is what a handle force sensor would measure; the plant applies it
+        over the period that follows (explicit in the contact state, like the inputs).
+        """
+        x0: float
+        x1: float
+        j11: float
+        j12: float
+        j21: float
+        j22: float
+        x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.q0, self.q1)
+        if self.environment.kind != FREE:
+            v0: float = j11 * self.dq0 + j12 * self.dq1
+            v1: float = j21 * self.dq0 + j22 * self.dq1
+            self.f0, self.f1, self.depth = contact(self.environment, x0, x1, v0, v1)
         return DeviceReading(
-            q,
+            (self.q0, self.q1),
             (self.dq0, self.dq1),
-            self.robot.position_floats(self.q0, self.q1),
+            (x0, x1),
             ZERO,
-            ZERO,
+            (self.f0, self.f1),
             NAN_PAIR,
             NAN_PAIR,
+            (j11, j12, j21, j22),
+            self.depth,
         )
 
     @cython.ccall
@@ -223,8 +256,10 @@ class SimulatedMaster(SimulatedDevice):
             (fh0, fh1),
             x_ref,
             self.q_ref[kr],
+            (j11, j12, j21, j22),
+            math.nan,
         )
 
 
-# The slave is a bare simulated robot (contact comes with the environment).
+# The slave is a simulated robot in its environment.
 SimulatedSlave = SimulatedDevice

@@ -309,6 +309,11 @@ class Robot:
         """Well-conditioned rectangle (x_min, x_max, y_min, y_max) [m] inside the workspace."""
         raise NotImplementedError
 
+    @property
+    def base_points_m(self) -> tuple[tuple[str, tuple[float, float]], ...]:
+        """The fixed base joints, ``(name, (x, y))`` [m] (an object must not cut them)."""
+        return (("joint 1", (0.0, 0.0)),)
+
     # ----- shared -----------------------------------------------------------------------
     def is_reachable(self, x: np.ndarray) -> bool:
         """Return True if the handle position x [m] is reachable (in the chosen branch)."""
@@ -499,6 +504,26 @@ class Robot:
             k = 1.0 / dt_s
             v1, v2 = _implicit_coulomb(v1, v2, m11 * k, m12 * k, m22 * k, self._fc1, self._fc2)
         return q1 + dt_s * v1, q2 + dt_s * v2, v1, v2
+
+    @cython.ccall
+    def model_torque(
+        self, q1: float, q2: float, dq1: float, dq2: float, a1: float, a2: float
+    ) -> tuple[float, float]:
+        """Joint torque the model needs for acceleration ``a`` at ``(q, dq)``, no contact.
+
+        ``M(q) a + h(q, dq) + b dq`` (Coulomb friction left out) [N m]: the inverse
+        dynamics a reaction force observer removes from its DOB's estimate.
+        """
+        m11: float
+        m12: float
+        m22: float
+        r1: float
+        r2: float
+        m11, m12, m22, r1, r2 = self._core(q1, q2, dq1, dq2, 0.0, 0.0)
+        return (
+            m11 * a1 + m12 * a2 - r1 + self._b1 * dq1,
+            m12 * a1 + m22 * a2 - r2 + self._b2 * dq2,
+        )
 
     @cython.ccall
     def handle_floats(
@@ -1089,6 +1114,11 @@ class Pantograph(Robot):
     def home_q(self) -> np.ndarray:
         """Nominal configuration [rad]: handle on the symmetry axis x = -a5/2, mid-height."""
         return self._home_q.copy()
+
+    @property
+    def base_points_m(self) -> tuple[tuple[str, tuple[float, float]], ...]:
+        """The two base joints P1 = (0, 0) and P5 = (-a5, 0) [m]."""
+        return (("P1", (0.0, 0.0)), ("P5", (-float(self.params.a5_m), 0.0)))
 
     @property
     def workspace_box_m(self) -> tuple[float, float, float, float]:

@@ -7,14 +7,25 @@ of the same configuration use the same numbers.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
+
+import numpy as np
 
 from common.config import Config
 from common.control.controllers import Controller, make_controller, pd_gains
 from common.control.dob import dob_params
 from common.control.operator import HandParams
-from common.control.reference import Reference, make_reference
-from common.model.devices import Device, Disturbance, SimulatedDevice, SimulatedMaster
+from common.control.reference import Press, Reference, make_reference
+from common.errors import UserError
+from common.model.devices import (
+    FREE_SPACE,
+    Device,
+    Disturbance,
+    SimulatedDevice,
+    SimulatedMaster,
+)
+from common.model.environment import FREE, SURFACE, EnvironmentParams
 from common.model.robots import Robot, make_robot
 from common.records import Pair
 from common.station.master import MasterParams
@@ -24,13 +35,17 @@ from common.units import NS_PER_S
 
 
 def device_robot(config: Config, device: str) -> Robot:
-    """The true robot of the master or the slave (base parameters plus the device's variation)."""
+    """The true robot of the master or the slave (base parameters plus the device's variation).
+
+    The master carries the operator's hand on its handle (``operator.hand_mass_kg``).
+    """
     dev = getattr(config, device)
     base = config.robot_params
+    hand = config.operator.hand_mass_kg if device == "master" else 0.0
     params = dataclasses.replace(
         base,
         inertia_scale=base.inertia_scale * dev.inertia_scale,
-        payload_kg=base.payload_kg + dev.payload_kg,
+        payload_kg=base.payload_kg + dev.payload_kg + hand,
         coulomb_nm=tuple(float(c) for c in dev.coulomb_nm),
         viscous_nms_per_rad=tuple(b * dev.viscous_scale for b in base.viscous_nms_per_rad),
     )
@@ -82,6 +97,17 @@ def controller_from_config(
         plike_damping_margin=c.plike.damping_margin,
         plike_use_dob=c.plike.use_dob,
         cdob_cutoff_rad_s=c.cdob.cutoff_rad_s,
+        contact_omega_n_rad_s=c.force.slave_omega_n_rad_s,
+        local_omega_n_rad_s=c.force.local_omega_n_rad_s,
+        wave_impedance_scale=c.force.wave_impedance_scale,
+        wave_filter_hz=c.force.wave_filter_hz,
+        model=nominal_robot(c) if c.run.method == "smo-fr" else None,
+        surface_limits=(
+            c.force.contact_threshold_n,
+            c.force.min_stiffness_n_per_m,
+            c.force.max_stiffness_n_per_m,
+            c.force.surface_rate_m_s,
+        ),
     )
 
 
@@ -128,6 +154,11 @@ def slave_params(config: Config) -> SlaveParams:
         max_command_torque_nm=s.max_command_torque_nm,
         max_command_angle_rad=s.max_command_angle_rad,
         max_hold_reach_rad=s.max_hold_reach_rad,
+        model=nominal_robot(config),
+        rfob_pole=math.exp(-config.force.rfob_cutoff_rad_s * config.run.dt_s),
+        force_sensor=config.force.source == "sensor",
+        drift_rate=config.force.drift_rate_1_s,
+        wave_pole=math.exp(-2.0 * math.pi * config.force.wave_filter_hz * config.run.dt_s),
         playout=playout_params(config),
     )
 
@@ -147,11 +178,45 @@ def run_duration_s(
     return dur
 
 
+def environment_params(config: Config, robot: Robot) -> EnvironmentParams:
+    """The slave's environment: the configured surface placed relative to the workspace.
+
+    Raises:
+        UserError: The surface cuts through the robot's base or leaves the workspace centre
+            (where the press starts) inside the object.
+    """
+    env = config.environment
+    if env.kind == "free":
+        return FREE_SPACE
+    n = np.asarray(env.normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    x_min, x_max, y_min, y_max = robot.workspace_box_m
+    centre = np.array([0.5 * (x_min + x_max), 0.5 * (y_min + y_max)])
+    point = centre - env.offset_m * n
+    for name, base in robot.base_points_m:
+        if float(n @ (np.asarray(base) - point)) <= 0.0:
+            raise UserError(
+                f"the {env.kind}'s surface passes through or behind the robot's base "
+                f"({name} at {tuple(base)}): change environment.normal or offset_m"
+            )
+    k, b = env.contact
+    return EnvironmentParams(SURFACE, (float(point[0]), float(point[1])),
+                             (float(n[0]), float(n[1])), k, b)  # fmt: skip
+
+
 def reference_from_config(
     config: Config, robot: Robot, max_samples: int | None = None
 ) -> Reference:
     """The operator reference of the run, sampled at the loop rate (see make_reference)."""
     r = config.reference
+    press = None
+    if config.run.reference == "press":
+        env = environment_params(config, robot)
+        if env.kind == FREE:
+            raise UserError("--reference press needs an object: --environment wall or soft")
+        depth = r.press_force_n / config.operator.stiffness_n_per_m
+        press = Press(env.point_m, env.normal, depth, r.press_speed_m_s, r.press_ramp_s,
+                      r.press_hold_s)  # fmt: skip
     return make_reference(
         config.run.reference,
         robot,
@@ -161,6 +226,7 @@ def reference_from_config(
         hold_s=r.hold_s,
         scale=r.scale,
         max_samples=max_samples,
+        press=press,
     )
 
 
@@ -180,10 +246,11 @@ def simulated_master(
 ) -> SimulatedMaster:
     """The simulated master robot (``robot``, default a new one) with the operator's hand."""
     op = config.operator
+    damping = op.press_damping_ns_per_m if config.run.reference == "press" else op.damping_ns_per_m
     return SimulatedMaster(
         robot if robot is not None else device_robot(config, "master"),
         config.run.dt_s,
-        HandParams(op.stiffness_n_per_m, op.damping_ns_per_m),
+        HandParams(op.stiffness_n_per_m, damping),
         reference.x_m,
         reference.dx_m_s,
         reference.q_rad,
@@ -199,12 +266,14 @@ def slave_start_q(config: Config, reference: Reference) -> Pair:
 
 
 def simulated_slave(config: Config, reference: Reference) -> SimulatedDevice:
-    """The simulated slave robot, at rest where the run starts."""
+    """The simulated slave robot in its environment, at rest where the run starts."""
+    robot = device_robot(config, "slave")
     return SimulatedDevice(
-        device_robot(config, "slave"),
+        robot,
         config.run.dt_s,
         slave_start_q(config, reference),
         device_disturbance(config, "slave"),
+        environment_params(config, robot),
     )
 
 

@@ -33,6 +33,7 @@ import cython
 
 from common.control.controllers import ControlInput, Controller, ControllerState, ControlOutput
 from common.control.dob import DobParams, DobState, dob_init, dob_step
+from common.control.force import NO_FEEDBACK_FORCE, FeedbackForce, handle_force
 from common.messages import DIRECTION_S2M, NO_SEQ, Command, Feedback, MasterState, PlayoutState
 from common.model.devices import DeviceReading
 from common.records import ZERO, Int, Pair
@@ -77,6 +78,7 @@ class MasterCoreState:
     rtt_ns: Int  # newest measured round trip (-1: none yet) [ns]
     playout: Playout  # the feedback playout (mutable, owned by this state)
     play_epoch: Int  # slave epoch of the playout's timeline (0: none yet)
+    fb_force: FeedbackForce  # the force-reflection part of the feedback played
 
 
 @cython.dataclasses.dataclass
@@ -118,6 +120,7 @@ def master_init(params: MasterParams, q0: Pair, epoch: int, dq0: Pair = ZERO) ->
         rtt_ns=-1,
         playout=Playout(params.playout),
         play_epoch=0,
+        fb_force=NO_FEEDBACK_FORCE,
     )
 
 
@@ -125,7 +128,7 @@ def _rejected(s: MasterCoreState, reason: str) -> MasterCoreState:
     return MasterCoreState(
         s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, s.fb_seq, s.fb_epoch, s.p_d, s.w_d,
         s.fb_cmd_pos, s.rejected + 1, count_reason(s.reject_reasons, reason), s.fb_time_ns,
-        s.rtt_ns, s.playout, s.play_epoch,
+        s.rtt_ns, s.playout, s.play_epoch, s.fb_force,
     )  # fmt: skip
 
 
@@ -133,6 +136,7 @@ def _arrived(s: MasterCoreState, rtt_ns: Int, play_epoch: Int) -> MasterCoreStat
     return MasterCoreState(
         s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, s.fb_seq, s.fb_epoch, s.p_d, s.w_d,
         s.fb_cmd_pos, s.rejected, s.reject_reasons, s.fb_time_ns, rtt_ns, s.playout, play_epoch,
+        s.fb_force,
     )  # fmt: skip
 
 
@@ -165,9 +169,9 @@ def master_receive(
 ) -> MasterCoreState:
     """Play the feedback between ``a`` and the next received ``b`` (the playout's output).
 
-    Position and velocity are blended, ``a + frac (b - a)``; so is the echo of the
-    command's playout position when both carry one of this master's epoch. A feedback
-    from a new slave epoch (restarted slave) replaces the old stream.
+    Position, velocity and the force-reflection fields are blended, ``a + frac (b - a)``;
+    so is the echo of the command's playout position when both carry one of this master's
+    epoch. A feedback from a new slave epoch (restarted slave) replaces the old stream.
     """
     g: float = frac
     f: float = 1.0 - frac
@@ -182,7 +186,20 @@ def master_receive(
         (f * qa[0] + g * qb[0], f * qa[1] + g * qb[1]),
         (f * wa[0] + g * wb[0], f * wa[1] + g * wb[1]),
         echo, s.rejected, s.reject_reasons, t_ns, s.rtt_ns, s.playout, s.play_epoch,
+        FeedbackForce(
+            _blend(a.tau_ext_hat_nm, b.tau_ext_hat_nm, f, g),
+            _blend(a.f_ext_hat_n, b.f_ext_hat_n, f, g),
+            _blend(a.x_m, b.x_m, f, g),
+            _blend(a.wave_v, b.wave_v, f, g),
+            f * a.energy_j + g * b.energy_j,
+        ),
     )  # fmt: skip
+
+
+@cython.ccall
+def _blend(a: Pair, b: Pair, f: float, g: float) -> tuple:
+    """``f a + g b`` of two pairs."""
+    return (f * a[0] + g * b[0], f * a[1] + g * b[1])
 
 
 @cython.ccall
@@ -211,8 +228,9 @@ def master_step(
     ctrl: Controller = params.controller
     out: ControlOutput
     inp = ControlInput(
-        state.k, q_m, dq_m, state.p_d, state.w_d, state.fb_cmd_pos, state.fb_seq, fb_advance
-    )
+        state.k, q_m, dq_m, state.p_d, state.w_d, state.fb_cmd_pos, state.fb_seq, fb_advance,
+        state.fb_force, tau_hand,
+    )  # fmt: skip
     ctrl_state, out = ctrl.step(state.ctrl, inp)
     dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_total_prev, dq_m)
     lim = params.torque_limit_nm
@@ -228,7 +246,7 @@ def master_step(
         s.k + 1, s.epoch, ctrl_state, dob_state,
         (tau_motor[0] + tau_hand[0], tau_motor[1] + tau_hand[1]), s.fb_seq, s.fb_epoch,
         s.p_d, s.w_d, s.fb_cmd_pos, s.rejected, s.reject_reasons, s.fb_time_ns, s.rtt_ns,
-        s.playout, s.play_epoch,
+        s.playout, s.play_epoch, s.fb_force,
     )  # fmt: skip
     return new, MasterOutput(out, tau_motor, tau_hat)
 
@@ -291,7 +309,10 @@ def master_period(
     state, mo = master_step(params, state, q, dq, reading.tau_ext_nm, fb_advance)
     c = mo.control
     stamp_ns = t_ns + late_ns
-    command = Command(stamp_ns, state.epoch, seq, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags)
+    command = Command(
+        stamp_ns, state.epoch, seq, c.tau, c.q_ref, c.dq_ref, c.kp, c.kd, c.flags, c.wave_u,
+        c.wave_b, c.energy_j,
+    )  # fmt: skip
     log = MasterState(
         stamp_ns,
         seq,
@@ -310,6 +331,8 @@ def master_period(
         state.fb_seq,
         state.rtt_ns,
         state.rejected,
+        handle_force(reading.jacobian, c.tau_master),
+        c.passivity_j,
     )
     return state, MasterPeriod(
         mo.tau_motor, command, log, playout.record(stamp_ns, seq, DIRECTION_S2M)

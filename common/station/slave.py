@@ -34,7 +34,20 @@ import cython
 
 from common.control.controllers import FLAG_SLAVE_DOB, Gains
 from common.control.dob import DobParams, DobState, dob_init, dob_step
+from common.control.force import (
+    SlaveForceState,
+    damping_for,
+    handle_force,
+    joint_torque,
+    rfob_step,
+    slave_force_init,
+    tdpa_port,
+    wave_slave,
+)
 from common.messages import (
+    COMMAND_FLAG_SLAVE_RFOB,
+    COMMAND_FLAG_TDPA,
+    COMMAND_FLAG_WAVE,
     DIRECTION_M2S,
     FEEDBACK_FLAG_TORQUE_LIMITED,
     FEEDBACK_FLAG_WATCHDOG_HOLD,
@@ -44,7 +57,7 @@ from common.messages import (
     PlayoutState,
     SlaveState,
 )
-from common.model.devices import DeviceReading
+from common.model.devices import NAN_JACOBIAN, DeviceReading
 from common.records import ZERO, Int, Pair
 from common.station.playout import MALFORMED, Playout, PlayoutParams, count_reason
 
@@ -71,6 +84,11 @@ class SlaveParams:
     max_command_angle_rad: float
     max_hold_reach_rad: float  # bound of the watchdog hold's coasting reach [rad]
     playout: PlayoutParams  # of the commands
+    model: Any  # the slave's model (common.model.robots.Robot) for the force observer
+    rfob_pole: float  # exp(-g_r Ts) of the reaction force observer's low-pass [-]
+    force_sensor: bool  # the force comes from a handle sensor, not the observer
+    drift_rate: float  # wave / TDPA reference drift toward the master [1/s]
+    wave_pole: float  # exp(-2 pi f Ts) of the slave's wave low-pass [-]
 
 
 @cython.dataclasses.dataclass
@@ -96,6 +114,7 @@ class SlaveCoreState:
     transit_min_ns: Int | None
     playout: Playout  # the command playout (mutable, owned by this state)
     play_epoch: Int  # master epoch of the playout's timeline (0: none yet)
+    force: SlaveForceState  # force estimate and wave / TDPA port
 
 
 @cython.dataclasses.dataclass
@@ -109,6 +128,11 @@ class SlaveOutput:
     cmd_stamp_ns: Int
     cmd_epoch: Int
     flags: Int  # FEEDBACK_FLAG_*
+    tau_ext_hat: Pair  # the environment's joint torque, estimated [N m]
+    f_ext_hat: Pair  # the same at the handle [N]
+    wave_v: Pair  # wave variable sent back
+    energy_j: float  # TDPA: energy into the network at the slave [J]
+    observer_j: float  # TDPA observer / wave channel energy out [J] (NaN: no port)
 
 
 @cython.dataclasses.dataclass
@@ -141,6 +165,7 @@ def slave_init(params: SlaveParams, q0: Pair, epoch: int, dq0: Pair = ZERO) -> S
         transit_min_ns=None,
         playout=Playout(params.playout),
         play_epoch=0,
+        force=slave_force_init((float(dq0[0]), float(dq0[1]))),
     )
 
 
@@ -199,7 +224,7 @@ def _rejected(state: SlaveCoreState, reason: str) -> SlaveCoreState:
     return SlaveCoreState(
         s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns, s.holding,
         s.q_hold, s.rejected + 1, count_reason(s.reject_reasons, reason), s.transit_min_ns,
-        s.playout, s.play_epoch,
+        s.playout, s.play_epoch, s.force,
     )  # fmt: skip
 
 
@@ -208,6 +233,7 @@ def _with_transit(state: SlaveCoreState, transit_min_ns: Int | None) -> SlaveCor
     return SlaveCoreState(
         s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns, s.holding,
         s.q_hold, s.rejected, s.reject_reasons, transit_min_ns, s.playout, s.play_epoch,
+        s.force,
     )  # fmt: skip
 
 
@@ -241,8 +267,9 @@ def slave_receive(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns
 def blend_commands(a: Command, b: Command, frac: float) -> Command:
     """The command between ``a`` and the next received ``b``: ``a + frac (b - a)``.
 
-    Torque, references and gains are blended linearly; seq, stamp, epoch and flags are
-    ``a``'s (the playout position says how far toward ``b``).
+    Torque, references, gains, the wave variable and the TDPA energy are blended linearly;
+    seq, stamp, epoch, flags and the wave impedance are ``a``'s (the playout position says
+    how far toward ``b``).
     """
     if frac == 0.0:
         return a
@@ -263,6 +290,9 @@ def blend_commands(a: Command, b: Command, frac: float) -> Command:
         (f * p0[0] + g * p1[0], f * p0[1] + g * p1[1]),
         (f * d0[0] + g * d1[0], f * d0[1] + g * d1[1]),
         a.flags,
+        (f * a.wave_u[0] + g * b.wave_u[0], f * a.wave_u[1] + g * b.wave_u[1]),
+        a.wave_b,
+        f * a.energy_j + g * b.energy_j,
     )
 
 
@@ -277,7 +307,7 @@ def slave_apply(
     s = state
     return SlaveCoreState(
         s.k, s.epoch, s.dob, s.tau_prev, cmd, pos, rate, t_ns, s.holding, s.q_hold,
-        s.rejected, s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch,
+        s.rejected, s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch, s.force,
     )  # fmt: skip
 
 
@@ -303,13 +333,31 @@ def _coast_end(params: SlaveParams, q: Pair, dq: Pair) -> tuple:
 
 
 @cython.ccall
-def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, dq: Pair) -> tuple:
+def slave_step(
+    params: SlaveParams,
+    state: SlaveCoreState,
+    t_ns: Int,
+    q: Pair,
+    dq: Pair,
+    jac: tuple = NAN_JACOBIAN,
+    f_sensor: Pair = ZERO,
+) -> tuple:
     """The law at local time ``t_ns`` with the measured joint state.
+
+    Args:
+        params: constants.
+        state: state after this period's command was applied.
+        t_ns: local time. [ns]
+        q: joint angles. [rad]
+        dq: joint velocities. [rad/s]
+        jac: the handle Jacobian (J11, J12, J21, J22). [m/rad]
+        f_sensor: the handle force sensor's reading (``force.source = "sensor"``). [N]
 
     Returns:
         The new state (``k`` incremented) and the :class:`SlaveOutput`: the torque with
         the feedback's echo fields.
     """
+    fs: SlaveForceState = state.force
     dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_prev, dq)
     cmd = state.cmd
     since_ns = t_ns - state.cmd_received_ns
@@ -326,6 +374,22 @@ def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, d
     elif not fresh and not holding:
         holding = True
         q_hold = _coast_end(params, q, dq)
+    cflags: Int = 0 if cmd is None else cmd.flags
+    # The environment's torque, estimated when the command asks for force reflection.
+    tau_ext = ZERO
+    f_ext = ZERO
+    if cflags & COMMAND_FLAG_SLAVE_RFOB:
+        if params.force_sensor:
+            f_ext = (float(f_sensor[0]), float(f_sensor[1]))
+            tau_ext = joint_torque(jac, f_ext)
+        else:
+            d = params.dob
+            tau_ext = rfob_step(params.model, d.J_nom, d.b_nom, d.dt_s, params.rfob_pole,
+                                fs.tau_ext_hat, q, dq, fs.dq_prev, tau_hat)  # fmt: skip
+            f_ext = handle_force(jac, tau_ext)
+    q_sd, port_on, wave_u = fs.q_sd, False, ZERO
+    e_in, e_out, e_pc, observer = fs.e_in, fs.e_out, fs.e_pc, math.nan
+    wave_v = ZERO
     flags = 0
     if holding:
         kp, kd = params.hold_gains
@@ -343,25 +407,73 @@ def slave_step(params: SlaveParams, state: SlaveCoreState, t_ns: Int, q: Pair, d
         # The feed-forward torque is a torque per command: scaled by the playout's rate,
         # the slave receives the impulse the master sent whatever the playout does.
         r: float = state.cmd_rate
-        tau_ref = (
-            r * tau[0] + kp[0] * (qr[0] - q[0]) + kd[0] * (dqr[0] - dq[0]),
-            r * tau[1] + kp[1] * (qr[1] - q[1]) + kd[1] * (dqr[1] - dq[1]),
-        )
-        use_dob = bool(cmd.flags & FLAG_SLAVE_DOB)
+        x_sd = fs.q_sd if fs.port_on else (float(q[0]), float(q[1]))
+        dt: float = params.dob.dt_s
+        if cflags & COMMAND_FLAG_WAVE and cmd.wave_b > 0.0:
+            # received waves scaled by sqrt(playout rate): no energy from a warped delay
+            g: float = math.sqrt(r)
+            a_f: float = params.wave_pole
+            u = (
+                a_f * fs.wave_u[0] + (1.0 - a_f) * g * cmd.wave_u[0],
+                a_f * fs.wave_u[1] + (1.0 - a_f) * g * cmd.wave_u[1],
+            )
+            wave_u = u
+            tau_ref, w_sd, wave_v, q_sd = wave_slave(
+                cmd.wave_b, u, x_sd, qr, q, dq, kp, kd, params.drift_rate, dt
+            )
+            port_on = True
+            prev = fs.observer_j if math.isfinite(fs.observer_j) else 0.0
+            observer = prev + dt * (tau_ref[0] * w_sd[0] + tau_ref[1] * w_sd[1])
+        elif cflags & COMMAND_FLAG_TDPA:
+            v = (
+                dqr[0] + params.drift_rate * (qr[0] - x_sd[0]),
+                dqr[1] + params.drift_rate * (qr[1] - x_sd[1]),
+            )
+            # power into the network here: the environment's torque against the slave's
+            # motion (a static press costs no energy)
+            e_in, e_out, observer, dissipate = tdpa_port(
+                tau_ext, dq, e_in, e_out, e_pc, cmd.energy_j, dt
+            )
+            if dissipate > 0.0:  # admittance PC: move the flow along the force
+                beta: float = damping_for(dissipate, tau_ext, dt)
+                v = (v[0] + beta * tau_ext[0], v[1] + beta * tau_ext[1])
+                e_pc += dissipate
+                observer = 0.0
+            tau_ref = (
+                kp[0] * (x_sd[0] - q[0]) + kd[0] * (v[0] - dq[0]),
+                kp[1] * (x_sd[1] - q[1]) + kd[1] * (v[1] - dq[1]),
+            )
+            q_sd = (x_sd[0] + dt * v[0], x_sd[1] + dt * v[1])
+            port_on = True
+        else:
+            tau_ref = (
+                r * tau[0] + kp[0] * (qr[0] - q[0]) + kd[0] * (dqr[0] - dq[0]),
+                r * tau[1] + kp[1] * (qr[1] - q[1]) + kd[1] * (dqr[1] - dq[1]),
+            )
+        use_dob = bool(cflags & (FLAG_SLAVE_DOB | COMMAND_FLAG_SLAVE_RFOB))
         echo = (cmd.seq, cmd.stamp_ns, cmd.epoch)
         pos = state.cmd_pos
     if use_dob:
-        tau_ref = (tau_ref[0] + tau_hat[0], tau_ref[1] + tau_hat[1])
+        # RFOB mode compensates the model's terms only: the environment acts on the slave.
+        comp0: float = tau_hat[0] + tau_ext[0] if cflags & COMMAND_FLAG_SLAVE_RFOB else tau_hat[0]
+        comp1: float = tau_hat[1] + tau_ext[1] if cflags & COMMAND_FLAG_SLAVE_RFOB else tau_hat[1]
+        tau_ref = (tau_ref[0] + comp0, tau_ref[1] + comp1)
     lim = params.torque_limit_nm
     tau_out = (_clip(tau_ref[0], lim), _clip(tau_ref[1], lim))
     if tau_out != tau_ref:
         flags |= FEEDBACK_FLAG_TORQUE_LIMITED
+    force = SlaveForceState(tau_ext, f_ext, (float(dq[0]), float(dq[1])), q_sd, port_on,
+                            e_in, e_out, e_pc, observer, wave_v, wave_u)  # fmt: skip
     s = state
     new = SlaveCoreState(
         s.k + 1, s.epoch, dob_state, tau_out, cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns,
         holding, q_hold, s.rejected, s.reject_reasons, transit_min, s.playout, s.play_epoch,
+        force,
     )  # fmt: skip
-    return new, SlaveOutput(tau_out, tau_hat, echo[0], pos, echo[1], echo[2], flags)
+    return new, SlaveOutput(
+        tau_out, tau_hat, echo[0], pos, echo[1], echo[2], flags, tau_ext, f_ext, wave_v, e_in,
+        observer,
+    )  # fmt: skip
 
 
 @cython.ccall
@@ -417,7 +529,7 @@ def slave_period(
         state = _replace(state, cmd_rate=0.0)
     q, dq = reading.q_rad, reading.dq_rad_s
     seq = state.k
-    state, out = slave_step(params, state, t_ns, q, dq)
+    state, out = slave_step(params, state, t_ns, q, dq, reading.jacobian, reading.f_ext_n)
     stamp_ns = t_ns + late_ns
     feedback = Feedback(
         stamp_ns,
@@ -432,6 +544,11 @@ def slave_period(
         out.tau,
         out.tau_dis_hat,
         out.flags,
+        reading.x_m,
+        out.tau_ext_hat,
+        out.f_ext_hat,
+        out.wave_v,
+        out.energy_j,
     )
     log = SlaveState(
         stamp_ns,
@@ -447,6 +564,10 @@ def slave_period(
         late_ns,
         out.flags,
         state.rejected,
+        reading.f_ext_n,
+        reading.contact_depth_m,
+        out.f_ext_hat,
+        out.observer_j,
     )
     new_reasons = ()
     if len(state.reject_reasons) > n_reasons:
