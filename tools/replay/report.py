@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from common import analysis as an
@@ -31,7 +32,14 @@ from common.messages import (
     RelayRecord,
     SlaveState,
 )
-from common.metrics import delay_stats, json_safe, playout_keys, playout_summary
+from common.metrics import (
+    contact_stable,
+    delay_stats,
+    force_metrics,
+    json_safe,
+    playout_keys,
+    playout_summary,
+)
 from common.sim import DIVERGED_RAD
 from common.station.build import device_robot, reference_from_config, run_duration_s
 from plumbing.logread import decode_record
@@ -81,6 +89,9 @@ def collect(
     timing = {"master": an.LoopAccumulator(period_ns), "slave": an.LoopAccumulator(period_ns)}
     plot_m, plot_s = _Plot(), _Plot()
     plot_playout = {"m2s": _Plot(), "s2m": _Plot()}
+    # force reflection: the master's displayed force and energy by seq, the slave's rows
+    force_m: dict[int, tuple] = {}
+    force_s: list[tuple] = []
     last_playout: dict[str, Any] = {"m2s": None, "s2m": None}
     last_slave: Any = None
     pair = pair_of(logs)
@@ -120,10 +131,15 @@ def collect(
         role = lf.role
         if isinstance(msg, MasterState):
             collector.master(msg.seq, msg.stamp_ns, msg.q_rad, msg.x_m, msg.p_e_rad)
+            force_m[msg.seq] = (*msg.f_display_n, msg.passivity_j)
             timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_m.add((msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m))
         elif isinstance(msg, SlaveState):
             collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_pos)
+            force_s.append(
+                (*msg.f_contact_n, *msg.f_ext_hat_n, msg.penetration_m, msg.cmd_pos,
+                 msg.passivity_j)
+            )  # fmt: skip
             timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_s.add((msg.stamp_ns, *msg.q_rad, *msg.x_m))
             last_slave = msg
@@ -156,6 +172,8 @@ def collect(
         "plot_m": plot_m,
         "plot_s": plot_s,
         "plot_playout": plot_playout,
+        "force_m": force_m,
+        "force_s": force_s,
         "last_playout": last_playout,
         "last_slave": last_slave,
         "messages": n,
@@ -178,6 +196,26 @@ def sim_diverged(
         return False
     err = abs(last[0] - last_master[0]) + abs(last[1] - last_master[1])
     return not math.isfinite(err) or err > DIVERGED_RAD
+
+
+def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, Any]:
+    """The contact metrics (``common.metrics.force_metrics``) of a log's state records."""
+    n = max(force_m) + 1 if force_m else 0
+    m = np.full((n, 3), np.nan)
+    for seq, row in force_m.items():
+        m[seq] = row
+    sl = np.asarray(force_s, dtype=float).reshape(-1, 7)
+    robot = device_robot(config, "master")
+    hold = reference_from_config(config, robot).hold_window_s
+    out = force_metrics(
+        dt_s=config.run.dt_s, method=config.run.method, f_display=m[:, 0:2],
+        f_contact=sl[:, 0:2], f_hat=sl[:, 2:4], penetration=sl[:, 4], cmd_pos=sl[:, 5],
+        hold_window_s=hold, passivity_m=m[:, 2], passivity_s=sl[:, 6],
+    )  # fmt: skip
+    out["environment"] = config.environment.kind
+    if config.environment.kind != "free":
+        out["contact_force_target_n"] = config.reference.press_force_n
+    return out
 
 
 def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any]:
@@ -235,6 +273,11 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
             entry["configured"]["bound_s"] = delay_upper_bound_s(prof_objs[d])
         realized[d] = entry
     summary["realized_delay"] = realized
+    if config is not None and acc["force_s"]:
+        force = log_force_metrics(config, acc["force_m"], acc["force_s"])
+        summary.update(force)
+        if config.environment.kind != "free":
+            summary["stable"] = contact_stable(summary, force, finished)
     period_s = config.run.dt_s if config is not None else 1e-3
     last = acc["last_playout"]
     summary.update(
