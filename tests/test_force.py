@@ -161,7 +161,7 @@ def test_smo_fr_presses_the_soft_object_and_on_scara():
                 "--set",
                 "environment.normal=0,1",
                 "--set",
-                "environment.offset_m=0.2",
+                "environment.offset_m=0.1",
             ],
             "base",
         ),
