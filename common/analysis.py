@@ -16,6 +16,8 @@ accumulators).
   ``delivered`` records matched by ``seq``: exact integer moments, a 10 µs histogram for
   percentiles and plots, loss, duplicates, reordering; memory bounded by the number of
   messages in flight.
+* :class:`PhaseSplit`: the relay's realized and drawn delays of one direction split by
+  scenario phase (``docs/scenarios.md``).
 * :func:`sim_delay_trace` / :func:`station_delay_trace`: the per-message delay sequence a
   run experienced, in the simulator's message indexing, for ``teleop-replay resim``;
   :func:`trace_profile` turns it into a :class:`common.channel.models.ChannelProfile` that
@@ -24,6 +26,7 @@ accumulators).
 
 from __future__ import annotations
 
+import bisect
 import math
 from array import array
 from collections import deque
@@ -38,12 +41,13 @@ from common.channel.models import (
     ChannelRngs,
     ChannelState,
     ReplayDelay,
+    Scenario,
     TraceDelay,
     delay_moments,
     draw_detailed,
 )
 from common.channel.spec import profile_from_dict
-from common.metrics import is_stable, tracking_metrics
+from common.metrics import delay_stats, is_stable, tracking_metrics
 from common.units import NS_PER_S
 
 #: Histogram bin width of realized delays [ns] (percentile resolution).
@@ -549,8 +553,57 @@ def profile_moments(profile_desc: Mapping[str, Any] | None) -> dict[str, Any]:
         prof = profile_from_dict(profile_desc)
     except Exception:  # foreign or newer description: show the spec only
         return {"spec": profile_desc.get("spec")}
+    if isinstance(prof, Scenario):
+        phases = []
+        for p in prof.phases:
+            mean, std = delay_moments(p.profile.delay)
+            phases.append({"at_s": p.at_s, "mean_s": mean, "std_s": std})
+        return {"spec": profile_desc.get("spec"), "phases": phases}
     mean, std = delay_moments(prof.delay)
     return {"spec": profile_desc.get("spec"), "mean_s": mean, "std_s": std}
+
+
+class PhaseSplit:
+    """The relay's delays of one direction, split by scenario phase.
+
+    Feed the phase starts (:meth:`phase`, from the relay's phase records or, for a
+    simulator log, from the scenario and its first message) and the relay records
+    (:meth:`add`) in log-time order: a message belongs to the phase its arrival time at
+    the relay falls in (a phase starts before any of its messages is released).
+    """
+
+    def __init__(self) -> None:
+        self._starts: list[int] = []
+        self._phases: list[dict[str, Any]] = []
+        self._realized: list[array] = []
+        self._drawn: list[array] = []
+
+    def phase(self, t_ns: int, index: int, at_s: float, spec: str) -> None:
+        """Phase ``index`` (from 0, starting at ``at_s`` on the scenario clock) from ``t_ns``."""
+        self._starts.append(t_ns)
+        self._phases.append({"phase": index, "at_s": at_s, "spec": spec, "t_start_ns": t_ns})
+        self._realized.append(array("q"))
+        self._drawn.append(array("q"))
+
+    def add(self, t_in_ns: int, realized_ns: int, drawn_ns: int) -> None:
+        """One released message: arrival at the relay, realized and drawn delay [ns]."""
+        i = bisect.bisect_right(self._starts, t_in_ns) - 1
+        if i >= 0:
+            self._realized[i].append(realized_ns)
+            self._drawn[i].append(drawn_ns)
+
+    def stats(self) -> list[dict[str, Any]]:
+        """Per phase entered: its index, start, spec and realized/drawn delay statistics."""
+        out = []
+        for info, realized, drawn in zip(self._phases, self._realized, self._drawn, strict=True):
+            entry = dict(info, released=len(realized))
+            for name, values in (("realized", realized), ("drawn", drawn)):
+                a = np.asarray(values, dtype=np.int64)
+                entry[name] = delay_stats(a)
+                if a.size:
+                    entry[name].update(min_s=int(a.min()) / NS_PER_S, max_s=int(a.max()) / NS_PER_S)
+            out.append(entry)
+        return out
 
 
 def redraw_delays(

@@ -54,10 +54,16 @@ empty query returns the current profiles and counters.
 Usage::
 
     teleop-netem [--listen tcp/127.0.0.1:7447] [--delay SPEC|FILE.toml]
-                 [--delay-m2s SPEC] [--delay-s2m SPEC] [--seed N] [--pair P ...]
+                 [--delay-m2s SPEC] [--delay-s2m SPEC] [--scenario FILE.toml]
+                 [--seed N] [--pair P ...]
                  [--record PATH.mcap] [--security DIR (with --listen tls/HOST:PORT)]
                  [--max-rate-hz 3000] [--max-payload-bytes 4096] [--capacity 8192]
-    teleop-netem set --connect tcp/127.0.0.1:7447 [--pair P] [--direction both] --delay SPEC
+    teleop-netem set --connect tcp/127.0.0.1:7447 [--pair P] [--direction both]
+                     (--delay SPEC | --scenario FILE.toml) [--security DIR [--role admin]]
+
+With ``--security`` the relay's access control lets only the ``admin`` certificate (made by
+``teleop-certs``) query the admin key; a request under another role gets no reply (zenoh's
+denials are silent), which ``teleop-netem set`` reports as a refusal (exit 2).
 """
 
 from __future__ import annotations
@@ -81,14 +87,16 @@ import zenoh
 from common.channel.models import (
     DEFAULT_CAPACITY,
     DEFAULT_SPEC,
-    ChannelProfile,
     ChannelRngs,
     ChannelState,
     DelayLine,
+    Profile,
+    Scenario,
     draw_detailed,
 )
 from common.channel.spec import (
     DIRECTIONS,
+    SCENARIO_PREFIX,
     describe,
     format_spec,
     parse_profile_argument,
@@ -106,18 +114,25 @@ from plumbing.cliargs import (
     positive_int,
 )
 from plumbing.files import load_profiles
+from plumbing.pki import client_tls
 from plumbing.realtime import (
     install_shutdown_signals,
     set_realtime,
     set_realtime_threads,
     set_timer_slack_ns,
 )
-from plumbing.security import INSECURE_WARNING, apply_relay_security, is_tls, load_identity
+from plumbing.security import (
+    ADMIN,
+    ADMIN_KEY,
+    INSECURE_WARNING,
+    apply_relay_security,
+    is_tls,
+    load_identity,
+)
 from plumbing.zenoh_io import DEFAULT_LISTEN, validate_endpoint, zenoh_config
 
 log = logging.getLogger("teleop-netem")
 
-ADMIN_KEY = "teleop/@netem/profile"
 ACK_KEY = "teleop/@netem/profile/ack"
 NODE_NAME = "netem"
 PROG = "teleop-netem"
@@ -209,11 +224,12 @@ class Stream:
     direction: str
     delivered_key: str
     rngs: ChannelRngs
-    profile: ChannelProfile
+    profile: Profile
     state: ChannelState = field(default_factory=ChannelState)
     next_seq: int = 0
-    # recorder channel ids (sent, delivered, relay record), None without recording
-    channels: tuple[int, int, int] | None = None
+    # recorder channel ids (sent, delivered, relay record, scenario phase), None without
+    # recording
+    channels: tuple[int, int, int, int] | None = None
     publishers: dict[int, zenoh.Publisher] = field(default_factory=dict)
     # arrival-rate estimate of the rate limit: window start [ns], arrivals in it, the
     # previous window's rate [messages/ns]; the RNG of the shedding decisions
@@ -247,7 +263,7 @@ class Relay:
     def __init__(
         self,
         session: zenoh.Session,
-        profiles: dict[str, ChannelProfile],
+        profiles: dict[str, Profile],
         *,
         seed: int = 0,
         pairs: Sequence[str] = (),
@@ -269,7 +285,7 @@ class Relay:
         self.max_payload_bytes = int(max_payload_bytes)
         self._clock_ns = clock_ns
         self._defaults = dict(profiles)
-        self._pair_overrides: dict[tuple[str, str], ChannelProfile] = {}
+        self._pair_overrides: dict[tuple[str, str], Profile] = {}
         self._line = DelayLine(capacity)
         self._cond = threading.Condition(threading.Lock())
         self._streams: dict[str, Stream] = {}
@@ -355,7 +371,8 @@ class Relay:
                 if limit_per_ns > 0.0 and _shed(stream, t_in, limit_per_ns):
                     stats.shed += 1
                     return
-                res = draw_detailed(stream.profile, stream.state, t_in, stream.rngs)
+                profile, phase = stream.profile, stream.state.phase
+                res = draw_detailed(profile, stream.state, t_in, stream.rngs)
                 stream.state = res.state
                 seq = stream.next_seq
                 stream.next_seq = seq + 1
@@ -376,8 +393,33 @@ class Relay:
                     cond.notify()
             if stream.channels is not None:
                 self._record(stream.channels[0], t_in, payload)
+            if res.state.phase != phase and isinstance(profile, Scenario):
+                self._phase_entered(stream, profile, res.state, t_in)
 
         return on_sample
+
+    def _phase_entered(self, stream: Stream, scenario: Scenario, state: Any, t_in: int) -> None:
+        """Log a scenario phase change: stderr, an MCAP event and a phase record."""
+        i = state.phase
+        phase = scenario.phases[i]
+        t_s = (t_in - state.start_ns) * 1e-9
+        spec = format_spec(phase.profile)
+        text = (
+            f"scenario {stream.direction} pair={stream.pair}: phase {i + 1}/"
+            f"{len(scenario.phases)} from {phase.at_s:g} s (message at {t_s:.3f} s): {spec}"
+        )
+        log.info("%s", text)
+        self._event("info", text)
+        if stream.channels is not None:
+            record = {
+                "direction": stream.direction,
+                "phase": i,
+                "phases": len(scenario.phases),
+                "at_s": phase.at_s,
+                "t_s": t_s,
+                "spec": spec,
+            }
+            self._record(stream.channels[3], t_in, json.dumps(record).encode(), raw=True)
 
     def _new_stream(self, key: str, direction: str) -> Stream | None:
         parts = key.split("/")
@@ -457,7 +499,7 @@ class Relay:
         with self._cond:
             stats.add_release(lateness, t_out - t_in)
         if stream.channels is not None:
-            _, ch_delivered, ch_record = stream.channels
+            _, ch_delivered, ch_record, _ = stream.channels
             self._record(ch_delivered, t_out, payload)
             rec = RelayRecord(
                 stamp_ns=t_out,
@@ -493,20 +535,25 @@ class Relay:
 
     # -- recording ------------------------------------------------------------------------
 
-    def _register_pair(self, pair: str) -> dict[str, tuple[int, int, int]]:
+    def _register_pair(self, pair: str) -> dict[str, tuple[int, int, int, int]]:
+        from plumbing.recorder import PHASE_SCHEMA, phase_topic  # noqa: PLC0415
+
         rec = self.recorder
         table = topics(pair)
         k = keys(pair)
+        phase = rec.register_json(phase_topic(pair), PHASE_SCHEMA["title"], PHASE_SCHEMA)
         return {
             "m2s": (
                 rec.register(k.m2s_sent, table[k.m2s_sent]),
                 rec.register(k.m2s_delivered, table[k.m2s_delivered]),
                 rec.register(k.relay_m2s, RelayRecord),
+                phase,
             ),
             "s2m": (
                 rec.register(k.s2m_sent, table[k.s2m_sent]),
                 rec.register(k.s2m_delivered, table[k.s2m_delivered]),
                 rec.register(k.relay_s2m, RelayRecord),
+                phase,
             ),
         }
 
@@ -710,11 +757,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default=DEFAULT_LISTEN, help="endpoint, default %(default)s")
     p.add_argument(
         "--delay",
-        default=DEFAULT_SPEC,
-        help="profile of both directions: SPEC or FILE.toml (default %(default)s)",
+        help=f"profile of both directions: SPEC, FILE.toml or scenario:FILE.toml (default "
+        f"{DEFAULT_SPEC})",
     )
     p.add_argument("--delay-m2s", help="master->slave profile (SPEC or FILE.toml)")
     p.add_argument("--delay-s2m", help="slave->master profile (SPEC or FILE.toml)")
+    p.add_argument(
+        "--scenario",
+        metavar="FILE.toml",
+        help="timed phases of profiles (docs/scenarios.md), on the clock of each stream's "
+        "first message; instead of --delay",
+    )
     p.add_argument("--seed", type=nonneg_int, default=0, help="run seed (default 0)")
     p.add_argument("--pair", action="append", default=[], help="station pair to serve (repeatable)")
     p.add_argument("--record", help="MCAP file recording all traffic and relay timing")
@@ -776,18 +829,49 @@ def build_parser() -> argparse.ArgumentParser:
 
 def build_set_parser() -> argparse.ArgumentParser:
     """Parser of ``teleop-netem set``."""
-    p = UserErrorParser(prog="teleop-netem set", description="Change a running relay's profile.")
+    p = UserErrorParser(
+        prog="teleop-netem set", description="Change a running relay's profile or scenario."
+    )
     p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint")
     p.add_argument("--pair", help="only this station pair (default: all pairs)")
     p.add_argument("--direction", choices=("m2s", "s2m", "both"), default="both")
-    p.add_argument("--delay", required=True, help="SPEC or FILE.toml")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--delay", help="SPEC, FILE.toml or scenario:FILE.toml")
+    what.add_argument(
+        "--scenario", metavar="FILE.toml", help="a scenario (its clock starts at the next message)"
+    )
     p.add_argument("--timeout-s", type=float, default=5.0, help="reply timeout [s]")
-    p.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    tls = p.add_mutually_exclusive_group()
+    tls.add_argument("--zenoh-config", help="zenoh JSON5 config file (TLS keys etc.)")
+    tls.add_argument(
+        "--security",
+        metavar="DIR",
+        help="mutual TLS with the ROLE certificate of this teleop-certs directory (connect "
+        "with tls/HOST:PORT); the relay lets only the admin role change profiles",
+    )
+    p.add_argument(
+        "--role",
+        default=ADMIN,
+        help="certificate of --security DIR to use (default %(default)s)",
+    )
     return p
 
 
-def _resolve_profiles(args: argparse.Namespace) -> dict[str, ChannelProfile]:
-    m2s, s2m = load_profiles(args.delay)
+def _delay_argument(args: argparse.Namespace) -> str:
+    """The profile argument of ``--delay`` or ``--scenario`` (one of them, or the default)."""
+    if getattr(args, "scenario", None) is not None:
+        if (
+            args.delay is not None
+            or getattr(args, "delay_m2s", None)
+            or getattr(args, "delay_s2m", None)
+        ):
+            raise UserError("--scenario and --delay/--delay-m2s/--delay-s2m are mutually exclusive")
+        return SCENARIO_PREFIX + args.scenario
+    return DEFAULT_SPEC if args.delay is None else args.delay
+
+
+def _resolve_profiles(args: argparse.Namespace) -> dict[str, Profile]:
+    m2s, s2m = load_profiles(_delay_argument(args))
     if args.delay_m2s is not None:
         m2s = load_profiles(args.delay_m2s)[0]
     if args.delay_s2m is not None:
@@ -847,7 +931,7 @@ def _run(args: argparse.Namespace) -> int:
 def _serve(
     args: argparse.Namespace,
     listen: str,
-    profiles: dict[str, ChannelProfile],
+    profiles: dict[str, Profile],
     conf: zenoh.Config,
     recorder: Any,
     stop: threading.Event,
@@ -936,13 +1020,22 @@ def _set(args: argparse.Namespace) -> int:
         validate_pair(args.pair)
     if not args.timeout_s > 0:
         raise UserError(f"--timeout-s must be > 0, got {args.timeout_s}")
-    m2s, s2m = load_profiles(args.delay)  # files are read here: the relay may not see them
+    # files are read here: the relay may not see them
+    m2s, s2m = load_profiles(_delay_argument(args))
     dirs = DIRECTIONS if args.direction == "both" else (args.direction,)
     requests = [{"direction": d, "profile": describe(m2s if d == "m2s" else s2m)} for d in dirs]
     for r in requests:
         if args.pair is not None:
             r["pair"] = args.pair
     conf = zenoh_config("client", connect=connect, path=args.zenoh_config)
+    if args.security is not None:
+        if not is_tls(connect):
+            raise UserError(f"--security needs --connect tls/HOST:PORT, got {connect!r}")
+        ident = load_identity(args.security, args.role)
+        tls = client_tls(ident.ca, ident.cert, ident.key)
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    # A client that cannot reach the relay fails at once instead of retrying.
+    conf.insert_json5("connect/timeout_ms", str(round(args.timeout_s * 1000)))
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -950,26 +1043,46 @@ def _set(args: argparse.Namespace) -> int:
         return 1
     try:
         for request in requests:
-            got = False
-            replies = session.get(ADMIN_KEY, payload=json.dumps(request), timeout=args.timeout_s)
-            for reply in replies:
-                got = True
-                if reply.ok is None:
-                    reason = reply.err.payload.to_string()
-                    print(f"{PROG}: error: relay rejected the profile: {reason}", file=sys.stderr)
-                    return 2
-                ack = json.loads(reply.ok.payload.to_string())
-                for c in ack.get("changes", []):
-                    print(f"set {c['direction']} pair={c['pair'] or '*'}: {c['profile']['spec']}")
-            if not got:
-                print(
-                    f"error: no relay answered on {connect} within {args.timeout_s} s",
-                    file=sys.stderr,
-                )
-                return 1
+            rc = _request(session, request, args, connect)
+            if rc:
+                return rc
     finally:
         session.close()
     return 0
+
+
+def _request(
+    session: zenoh.Session, request: dict[str, Any], args: argparse.Namespace, connect: str
+) -> int:
+    """Send one admin request; print what the relay applied. Returns the exit status."""
+    got = False
+    replies = session.get(ADMIN_KEY, payload=json.dumps(request), timeout=args.timeout_s)
+    for reply in replies:
+        got = True
+        if reply.ok is None:
+            reason = reply.err.payload.to_string()
+            print(f"{PROG}: error: relay rejected the profile: {reason}", file=sys.stderr)
+            return 2
+        ack = json.loads(reply.ok.payload.to_string())
+        for c in ack.get("changes", []):
+            print(f"set {c['direction']} pair={c['pair'] or '*'}: {c['profile']['spec']}")
+    if got:
+        return 0
+    if args.security is not None:
+        # Connected by mutual TLS to the relay itself: only its access control (which
+        # drops refused requests silently) keeps the query from its queryable.
+        print(
+            f"{PROG}: error: the relay at {connect} refused the request of role "
+            f"{args.role!r}: only the {ADMIN!r} certificate may change profiles "
+            f"(teleop-netem set --security DIR --role {ADMIN})",
+            file=sys.stderr,
+        )
+        return 2
+    print(
+        f"{PROG}: error: no relay answered on {connect} within {args.timeout_s} s",
+        file=sys.stderr,
+    )
+    return 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,6 +6,8 @@ import os
 from typing import Any
 
 RELAY_NAME = "relay"
+#: Common name of the admin's client certificate (plumbing.security.ADMIN).
+ADMIN_NAME = "admin"
 
 
 def cert_path(directory: str, role: str) -> str:

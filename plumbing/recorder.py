@@ -41,11 +41,13 @@ __all__ = [
     "LOG_LEVELS",
     "LOG_SCHEMA",
     "LOG_TOPIC",
+    "PHASE_SCHEMA",
     "Recorder",
     "RecorderError",
     "RecorderStats",
     "SimSink",
     "ThreadedRecorder",
+    "phase_topic",
 ]
 
 #: Topic of the event channel.
@@ -85,6 +87,27 @@ LOG_SCHEMA: Mapping[str, Any] = {
         "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
     },
 }
+
+#: JSON schema of the relay's scenario phase records (``teleop/P/relay/phase``): one per
+#: phase a direction enters, at the arrival time of the phase's first message.
+PHASE_SCHEMA: Mapping[str, Any] = {
+    "title": "teleop.ScenarioPhase",
+    "type": "object",
+    "properties": {
+        "direction": {"type": "string", "enum": ["m2s", "s2m"]},
+        "phase": {"type": "integer", "minimum": 0, "description": "index, from 0"},
+        "phases": {"type": "integer", "minimum": 1, "description": "phases in the scenario"},
+        "at_s": {"type": "number", "description": "phase start on the scenario clock [s]"},
+        "t_s": {"type": "number", "description": "this message on the scenario clock [s]"},
+        "spec": {"type": "string", "description": "the phase's profile"},
+    },
+}
+
+
+def phase_topic(pair: str) -> str:
+    """Topic of the relay's scenario phase records of station pair ``pair``."""
+    return f"teleop/{pair}/relay/phase"
+
 
 _U64_END = 1 << 64
 _LIBRARY = "teleop common.recorder"

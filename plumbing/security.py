@@ -10,8 +10,10 @@ Secure mode (``--security DIR``, a ``teleop-certs`` (:mod:`tools.certs`) output 
 * the relay's access control (:func:`access_control`) denies by default and allows, per
   certificate common name, exactly the traffic of that role: ``master`` may put on
   ``teleop/*/m2s/sent``, subscribe ``teleop/*/s2m/delivered`` and declare its liveliness
-  token ``teleop/*/@live/master``; ``slave`` the mirror image. Any other valid certificate
-  (e.g. an observer) connects and gets nothing.
+  token ``teleop/*/@live/master``; ``slave`` the mirror image; ``admin`` may query the
+  relay's admin key :data:`ADMIN_KEY` and receive its replies (``teleop-netem set``), and
+  only ``admin`` may. Any other valid certificate (e.g. an observer) connects and gets
+  nothing.
 
 Key names were checked against zenoh 1.10.2 (``docs/security.md``). Zenoh denials are
 silent (no error to the sender); the relay's own in-process subscribers and publishers are
@@ -32,11 +34,15 @@ from typing import Any
 import zenoh
 
 from common.errors import UserError
-from plumbing.pki import RELAY_NAME, ca_path, cert_path, key_path, station_config_path
+from plumbing.pki import ADMIN_NAME, RELAY_NAME, ca_path, cert_path, key_path, station_config_path
 
 INSECURE_WARNING = "insecure: plain tcp, no authentication"
 MASTER = "master"
 SLAVE = "slave"
+#: The role that may change a running relay's profiles (``teleop-netem set``).
+ADMIN = ADMIN_NAME
+#: The relay's admin queryable: profile and scenario changes, status (``docs/relay.md``).
+ADMIN_KEY = "teleop/@netem/profile"
 # Role -> (direction it publishes, direction it receives).
 _ROLE_DIRECTIONS = {MASTER: ("m2s", "s2m"), SLAVE: ("s2m", "m2s")}
 
@@ -142,11 +148,18 @@ def access_control(pairs: Sequence[str] = ()) -> dict[str, Any]:
             rule(f"{role}_live_out", "egress", ["liveliness_token"], k(f"@live/{peer}")),
         ]
         policies.append({"rules": ids, "subjects": [role]})
+    # The admin queries the relay's queryable and receives its reply; the put path of the
+    # admin key (insecure mode's acknowledged puts) stays closed.
+    ids = [
+        rule(f"{ADMIN}_query_in", "ingress", ["query"], [ADMIN_KEY]),
+        rule(f"{ADMIN}_reply_out", "egress", ["reply"], [ADMIN_KEY]),
+    ]
+    policies.append({"rules": ids, "subjects": [ADMIN]})
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": [{"id": r, "cert_common_names": [r]} for r in _ROLE_DIRECTIONS],
+        "subjects": [{"id": r, "cert_common_names": [r]} for r in (*_ROLE_DIRECTIONS, ADMIN)],
         "policies": policies,
     }
 
@@ -183,6 +196,8 @@ def has_client_certificate(conf: zenoh.Config) -> bool:
 
 
 __all__ = [
+    "ADMIN",
+    "ADMIN_KEY",
     "INSECURE_WARNING",
     "RELAY_NAME",
     "Identity",

@@ -59,11 +59,19 @@ def _mode(env: dict[str, str], cwd: Path = ROOT) -> dict[str, bool]:
     [
         ["--robot", "pantograph", "--method", "smo-dc", "--duration-s", "3"],
         ["--robot", "scara", "--method", "cdob", "--delay", "ar1:0.2,0.02,0.1", "--seed", "3"],
+        ["--method", "smo", "--delay", "scenario:SCENARIO", "--duration-s", "2.5"],
     ],
-    ids=["pantograph-smo-dc", "scara-cdob-ar1"],
+    ids=["pantograph-smo-dc", "scara-cdob-ar1", "pantograph-smo-scenario"],
 )
 def test_compiled_and_pure_runs_are_identical(tmp_path, args):
     env = {k: v for k, v in os.environ.items() if k != accel.PURE_ENV}
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(
+        "[[phase]]\nat_s = 0\ndelay = 'ar1:0.2,0.02,0.1;ordering=fifo'\n"
+        "[[phase]]\nat_s = 1\ndirection = 'm2s'\ndelay = 'gaussian:0.1,0.03;loss=gilbert:0.1,0.3'\n"
+        "[[phase]]\nat_s = 1.5\ndelay = 'uniform:0.05,0.15;duplicate=0.1'\n"
+    )
+    args = [a.replace("SCENARIO", str(scenario)) for a in args]
     if "--duration-s" not in args:
         args = [*args, "--duration-s", "3"]
     assert all(_mode(env).values())

@@ -407,7 +407,7 @@ def test_relay_survives_slow_consumer():
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--capacity", "0"], "positive integer"),
         (["set", "--delay", "constant:0", "--connect", "nowhere"], "bad endpoint"),
-        (["set", "--connect", "tcp/127.0.0.1:1"], "required: --delay"),
+        (["set", "--connect", "tcp/127.0.0.1:1"], "--delay --scenario is required"),
         (["set", "--delay", "constant:0", "--direction", "up"], "invalid choice"),
     ],
 )

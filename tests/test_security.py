@@ -25,8 +25,9 @@ from common.messages import keys
 from netem.probe import free_port
 from netem.relay import main as relay_main
 from plumbing.logread import iter_records
-from plumbing.pki import station_config_path
+from plumbing.pki import client_tls, station_config_path
 from plumbing.security import (
+    ADMIN_KEY,
     INSECURE_WARNING,
     access_control,
     apply_relay_security,
@@ -202,13 +203,13 @@ def test_certs_files_and_permissions(tmp_path):
     hosts = "127.0.0.1,::1,localhost,relay.example"
     assert certs_main(["--out", str(out), "--relay-hosts", hosts, "--days", "3"]) == 0
     assert stat.S_IMODE(out.stat().st_mode) == 0o700
-    for role in ("ca", "relay", "master", "slave"):
+    for role in ("ca", "relay", "master", "slave", "admin"):
         assert stat.S_IMODE((out / f"{role}-key.pem").stat().st_mode) == 0o600
         assert (out / f"{role}.pem").read_text().startswith("-----BEGIN CERTIFICATE-----")
     from cryptography import x509
 
     ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
-    for role in ("relay", "master", "slave"):
+    for role in ("relay", "master", "slave", "admin"):
         cert = x509.load_pem_x509_certificate((out / f"{role}.pem").read_bytes())
         cert.verify_directly_issued_by(ca)
         cn = cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value
@@ -222,6 +223,10 @@ def test_certs_files_and_permissions(tmp_path):
     tls = json.loads((out / "master.json5").read_text())["transport"]["link"]["tls"]
     assert tls["connect_certificate"] == str(out / "master.pem")
     assert tls["enable_mtls"] is True
+    bare = tmp_path / "bare"
+    assert certs_main(["--out", str(bare), "--no-admin"]) == 0
+    assert not (bare / "admin.pem").exists()
+    assert (bare / "master.pem").exists()
 
 
 @pytest.mark.parametrize(
@@ -234,6 +239,7 @@ def test_certs_files_and_permissions(tmp_path):
         (["--stations", "Master"], "station name"),
         (["--stations", "master,master"], "duplicate"),
         (["--stations", "relay"], "reserved"),
+        (["--stations", "master,admin"], "reserved for the admin"),
         (["--relay-hosts", "bad host"], "relay host"),
         (["--relay-hosts", ""], "--relay-hosts"),
     ],
@@ -280,6 +286,7 @@ def test_access_control_is_default_deny_per_role():
     assert acl["subjects"] == [
         {"id": "master", "cert_common_names": ["master"]},
         {"id": "slave", "cert_common_names": ["slave"]},
+        {"id": "admin", "cert_common_names": ["admin"]},
     ]
     rules = {r["id"]: r for r in acl["rules"]}
     assert all(r["permission"] == "allow" for r in rules.values())
@@ -292,7 +299,18 @@ def test_access_control_is_default_deny_per_role():
         ]
         for p in acl["policies"]
     }
-    assert puts_in == {"master": ["teleop/*/m2s/sent"], "slave": ["teleop/*/s2m/sent"]}
+    assert puts_in == {"master": ["teleop/*/m2s/sent"], "slave": ["teleop/*/s2m/sent"], "admin": []}
+    # only the admin may query the relay's admin key (and receive the reply), nothing else
+    on_admin_key = {
+        (p["subjects"][0], rules[rid]["flows"][0], m)
+        for p in acl["policies"]
+        for rid in p["rules"]
+        if ADMIN_KEY in rules[rid]["key_exprs"]
+        for m in rules[rid]["messages"]
+    }
+    assert on_admin_key == {("admin", "ingress", "query"), ("admin", "egress", "reply")}
+    admin_rules = next(p["rules"] for p in acl["policies"] if p["subjects"] == ["admin"])
+    assert all(rules[rid]["key_exprs"] == [ADMIN_KEY] for rid in admin_rules)
     assert access_control(["a", "b"])["rules"][0]["key_exprs"] == [
         "teleop/a/m2s/sent",
         "teleop/b/m2s/sent",
@@ -496,3 +514,52 @@ def test_security_flags_bad_input(pki, tmp_path, capsys):
     assert slave_main(argv) == 2
     assert "run teleop-certs" in capsys.readouterr().err
     assert not os.path.exists(rec)
+
+
+def _status(pki: Path, endpoint: str) -> dict:
+    """The relay's status (profiles and counters), queried with the admin certificate."""
+    conf = zenoh_config("client", connect=endpoint)
+    conf.insert_json5("transport/link/tls", json.dumps(client_tls(*files(pki, "admin"))))
+    with zenoh.open(conf) as s:
+        reply = next(iter(s.get(ADMIN_KEY, timeout=5.0)))
+        return json.loads(reply.ok.payload.to_string())
+
+
+def test_only_admin_changes_a_secure_relays_profile(pki, secure_relay, tmp_path):
+    endpoint, relay = secure_relay
+    netem = [PY, "-m", "netem.relay", "set", "--connect", endpoint, "--security", str(pki)]
+
+    def run(*extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([*netem, *extra], capture_output=True, text=True, timeout=60)
+
+    ok = run("--delay", "constant:0.05")
+    assert ok.returncode == 0, ok.stderr
+    assert "set m2s pair=*: constant:0.05" in ok.stdout
+    assert _status(pki, endpoint)["profiles"]["defaults"]["s2m"]["spec"] == "constant:0.05"
+    changes = relay.stderr().count("profile m2s pair=*")
+    for role in ("master", "slave", "intruder"):
+        refused = run("--delay", "constant:0.3", "--role", role)
+        assert refused.returncode == 2, refused.stderr
+        assert refused.stderr.count("\n") == 1
+        assert refused.stderr.startswith(f"teleop-netem: error: the relay at {endpoint} refused")
+        assert f"role {role!r}" in refused.stderr
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text("[[phase]]\nat_s = 2\ndelay = 'constant:0.3'\n")
+    import shutil
+
+    no_admin = tmp_path / "no-admin"
+    shutil.copytree(pki, no_admin)
+    (no_admin / "admin.pem").unlink()
+    for extra, needle in (
+        (["--scenario", str(scenario)], "no m2s phase at at_s = 0"),
+        (["--delay", "constant:0.3", "--security", str(no_admin)], "no certificate"),
+        (["--delay", "constant:0.3", "--connect", endpoint.replace("tls/", "tcp/")], "tls/"),
+    ):
+        bad = run(*extra)
+        assert bad.returncode == 2, bad.stderr
+        assert bad.stderr.count("\n") == 1
+        assert needle in bad.stderr
+    # nothing changed: the profile of the admin's request stays, the relay logged no change
+    assert _status(pki, endpoint)["profiles"]["defaults"]["m2s"]["spec"] == "constant:0.05"
+    assert relay.stderr().count("profile m2s pair=*") == changes
+    assert relay.proc.poll() is None

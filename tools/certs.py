@@ -11,9 +11,12 @@ Creates, in one output directory (``docs/security.md``):
   common name is the role name. The relay's access control keys on this name
   (:func:`plumbing.security.access_control`): only CN ``master`` may publish commands, only
   CN ``slave`` feedback.
-* ``ROLE.json5``: that station's zenoh TLS settings (absolute paths into the directory),
-  what ``teleop-master/teleop-slave --security DIR`` loads; also usable as
-  ``--zenoh-config``.
+* ``admin.pem`` / ``admin-key.pem`` (unless ``--no-admin``): the client certificate whose
+  holder may change a running relay's profiles and scenarios (``teleop-netem set
+  --security DIR``); the relay's access control refuses that to every other role.
+* ``ROLE.json5``: that station's (or the admin's) zenoh TLS settings (absolute paths into
+  the directory), what ``teleop-master/teleop-slave --security DIR`` loads; also usable
+  as ``--zenoh-config``.
 
 Private keys are written with mode 0600, the directory is created with 0700. Uses the
 ``cryptography`` package (imported when the command runs).
@@ -21,7 +24,7 @@ Private keys are written with mode 0600, the directory is created with 0700. Use
 Usage::
 
     teleop-certs --out DIR [--stations master,slave] [--relay-hosts 127.0.0.1,localhost]
-                 [--days N] [--force]
+                 [--days N] [--force] [--no-admin]
 
 On several hosts, copy the directory to the same absolute path on each (the JSON5 files
 name it), then delete from each host the private keys of the other roles and ``ca-key.pem``.
@@ -43,7 +46,15 @@ from typing import Any
 
 from common.errors import UserError
 from plumbing.cliargs import UserErrorParser, guarded
-from plumbing.pki import RELAY_NAME, ca_path, cert_path, client_tls, key_path, station_config_path
+from plumbing.pki import (
+    ADMIN_NAME,
+    RELAY_NAME,
+    ca_path,
+    cert_path,
+    client_tls,
+    key_path,
+    station_config_path,
+)
 
 CA_NAME = "teleop CA"
 PROG = "teleop-certs"
@@ -89,6 +100,11 @@ def parse_stations(text: str) -> tuple[str, ...]:
             )
         if n in (RELAY_NAME, "ca"):
             raise UserError(f"bad station name {n!r}: reserved")
+        if n == ADMIN_NAME:
+            raise UserError(
+                f"bad station name {n!r}: reserved for the admin certificate, which "
+                "teleop-certs creates anyway (unless --no-admin)"
+            )
     if len(set(names)) != len(names):
         raise UserError(f"bad --stations {text!r}: duplicate name")
     return names
@@ -132,8 +148,12 @@ def create_pki(
     *,
     force: bool = False,
     ca_name: str | None = None,
+    admin: bool = True,
 ) -> PkiFiles:
     """Create the CA, the relay's server certificate and one client certificate per station.
+
+    Also the ``admin`` client certificate (the role that may change the relay's profiles),
+    unless ``admin`` is False.
 
     Args:
         out: Output directory (created with mode 0700 if missing).
@@ -143,6 +163,7 @@ def create_pki(
         force: Replace an existing CA in ``out``.
         ca_name: Common name of the CA; default ``teleop CA <random hex>``, unique so that
             no other CA's certificates are checked against this one's key.
+        admin: Also create the ``admin`` certificate.
 
     Returns:
         The written paths.
@@ -261,7 +282,7 @@ def create_pki(
         except ValueError:
             relay_sans.append(x509.DNSName(h))
     issued = {RELAY_NAME: leaf(RELAY_NAME, ExtendedKeyUsageOID.SERVER_AUTH, relay_sans)}
-    for role in stations:
+    for role in (*stations, ADMIN_NAME) if admin else stations:
         issued[role] = leaf(role, ExtendedKeyUsageOID.CLIENT_AUTH, [])
 
     _write(key_path(out, "ca"), pem_key(ca_key), 0o600)
@@ -301,6 +322,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--days", default=str(DEFAULT_DAYS), help="validity [days] (default %(default)s)"
     )
     p.add_argument("--force", action="store_true", help="replace an existing CA in --out")
+    p.add_argument(
+        "--no-admin",
+        dest="admin",
+        action="store_false",
+        help="no admin certificate (by default one is created: the role that may change a "
+        "running relay's profiles with teleop-netem set --security DIR)",
+    )
     return p
 
 
@@ -326,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
             parse_relay_hosts(args.relay_hosts),
             days,
             force=args.force,
+            admin=args.admin,
         )
         roles = ", ".join(files.identities)
         print(f"{PROG}: wrote CA and certificates for {roles} to {args.out}")

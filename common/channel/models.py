@@ -52,6 +52,8 @@ Semantics (documented choices):
   applies. ``loop`` (default) wraps time modulo the last row's ``t_s``, so the last row
   closes the cycle (repeat the first delay there for a seamless loop); ``once`` holds the
   last delay after the end.
+* Scenarios (:class:`Scenario`): timed phases, each a profile, on the clock of the
+  channel's first message; a phase change is a profile change (``docs/scenarios.md``).
 """
 
 from __future__ import annotations
@@ -339,6 +341,61 @@ class ChannelProfile:
 DEFAULT_PROFILE = ChannelProfile()
 
 
+@dataclass(frozen=True, slots=True)
+class ScenarioPhase:
+    """One phase of a :class:`Scenario`: a profile from ``at_s`` on."""
+
+    # start, since the channel's first message [s]
+    at_s: float
+    profile: ChannelProfile
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    """A timed sequence of profiles for one direction (``docs/scenarios.md``).
+
+    Phase ``i`` applies to the messages arriving from ``phases[i].at_s`` after the
+    channel's first message on, until the next phase. A phase change is a profile change
+    (``docs/channel.md``): the FIFO clamp and the Gilbert-Elliott state carry over, the
+    AR(1) process and a trace's clock restart at the phase's first message.
+    """
+
+    phases: tuple[ScenarioPhase, ...]
+    # the file it was read from (for logs only)
+    path: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.phases:
+            raise UserError("a scenario needs at least one phase")
+        for i, phase in enumerate(self.phases):
+            if not isinstance(phase, ScenarioPhase) or not isinstance(
+                phase.profile, ChannelProfile
+            ):
+                raise UserError(f"scenario phase {i + 1} is not a profile")
+            _check_nonnegative(f"scenario phase {i + 1} at_s", phase.at_s)
+        if self.phases[0].at_s != 0.0:
+            raise UserError(f"the first phase must start at at_s = 0, not {self.phases[0].at_s!r}")
+        for i in range(1, len(self.phases)):
+            if self.phases[i].at_s <= self.phases[i - 1].at_s:
+                raise UserError(
+                    f"scenario phase {i + 1} (at_s = {self.phases[i].at_s!r}) does not start "
+                    f"after phase {i} (at_s = {self.phases[i - 1].at_s!r})"
+                )
+
+
+#: What a direction runs: one profile, or a scenario of profiles.
+Profile = ChannelProfile | Scenario
+
+
+def scenario_phase(scenario: Scenario, t_s: float) -> int:
+    """Index of the phase of a scenario at ``t_s`` since the channel's first message."""
+    i = 0
+    phases = scenario.phases
+    while i + 1 < len(phases) and phases[i + 1].at_s <= t_s:
+        i += 1
+    return i
+
+
 @cython.dataclasses.dataclass
 class ChannelState:
     """Immutable state of one channel direction (cheap on the hot path, see common.records).
@@ -350,6 +407,9 @@ class ChannelState:
         ge_bad: Gilbert-Elliott state (True = Bad).
         last_release_ns: Latest release time scheduled so far (FIFO clamp) [ns].
         drawn: Messages drawn so far (index of the next one, for ReplayDelay).
+        phase: Under a :class:`Scenario`: index of the phase of the last message
+            (-1 before the first); ``start_ns`` is then the scenario's clock origin.
+        inner: Under a :class:`Scenario`: the state of the current phase's profile.
     """
 
     start_ns: Int | None = None
@@ -358,14 +418,18 @@ class ChannelState:
     ge_bad: bool = False
     last_release_ns: Int | None = None
     drawn: Int = 0
+    phase: Int = -1
+    inner: Any = None  # ChannelState | None
 
     def after_profile_change(self) -> ChannelState:
-        """State to continue with after a profile swap.
+        """State to continue with after a profile swap (also a scenario's phase change).
 
         Keeps the FIFO clamp (new messages in ``fifo`` mode wait behind in-flight ones)
         and the Gilbert-Elliott state; restarts the AR(1) process and the trace clock
-        at the next message.
+        (and a scenario's clock) at the next message.
         """
+        if self.inner is not None:
+            return self.inner.after_profile_change()
         return ChannelState(ge_bad=self.ge_bad, last_release_ns=self.last_release_ns)
 
 
@@ -508,12 +572,12 @@ def _to_ns(delay_s: float, min_delay_s: float) -> Int:
 
 @cython.ccall
 def draw_detailed(
-    profile: ChannelProfile, state: ChannelState, t_in_ns: Int, rngs: ChannelRngs
+    profile: Profile, state: ChannelState, t_in_ns: Int, rngs: ChannelRngs
 ) -> DrawResult:
     """Decide the fate of one message entering the channel.
 
     Args:
-        profile: The direction's profile.
+        profile: The direction's profile (or scenario).
         state: The direction's state before this message.
         t_in_ns: Arrival time of the message at the channel [ns].
         rngs: The direction's random streams.
@@ -521,6 +585,8 @@ def draw_detailed(
     Returns:
         The new state, release times, drawn delays and the loss flag.
     """
+    if isinstance(profile, Scenario):
+        return _draw_scenario(profile, state, t_in_ns, rngs)
     model = profile.delay
     replay_lost = False
     if isinstance(model, ReplayDelay):
@@ -580,6 +646,20 @@ def draw_detailed(
     return DrawResult(new_state, releases, tuple(delays), lost)
 
 
+def _draw_scenario(
+    scenario: Scenario, state: ChannelState, t_in_ns: Int, rngs: ChannelRngs
+) -> DrawResult:
+    """One message under a scenario: the draw of its phase's profile."""
+    start_ns = t_in_ns if state.start_ns is None else state.start_ns
+    i = scenario_phase(scenario, (t_in_ns - start_ns) / NS_PER_S)
+    inner = state if state.inner is None else state.inner
+    if i != state.phase:
+        inner = inner.after_profile_change()
+    res = draw_detailed(scenario.phases[i].profile, inner, t_in_ns, rngs)
+    new_state = ChannelState(start_ns, None, None, False, None, state.drawn + 1, i, res.state)
+    return DrawResult(new_state, res.release_ns, res.delay_ns, res.lost)
+
+
 def _duplicate_delay_s(
     model: DelayModel,
     state: ChannelState,
@@ -595,12 +675,12 @@ def _duplicate_delay_s(
 
 
 def draw(
-    profile: ChannelProfile, state: ChannelState, t_in_ns: int, rngs: ChannelRngs
+    profile: Profile, state: ChannelState, t_in_ns: int, rngs: ChannelRngs
 ) -> tuple[ChannelState, tuple[int, ...]]:
     """Core channel step: release times of one message.
 
     Args:
-        profile: The direction's profile.
+        profile: The direction's profile (or scenario).
         state: The direction's state before this message.
         t_in_ns: Arrival time of the message at the channel [ns].
         rngs: The direction's random streams.
@@ -675,8 +755,13 @@ class DelayLine:
 DELAY_BOUND_SIGMAS = 4.0
 
 
-def delay_upper_bound_s(profile: ChannelProfile) -> float:
-    """Upper bound of the one-way delay a profile produces (Gaussian: mean + 4 sigma). [s]"""
+def delay_upper_bound_s(profile: Profile) -> float:
+    """Upper bound of the one-way delay a profile produces (Gaussian: mean + 4 sigma). [s]
+
+    A scenario's is the largest of its phases'.
+    """
+    if isinstance(profile, Scenario):
+        return max(delay_upper_bound_s(p.profile) for p in profile.phases)
     d = profile.delay
     if isinstance(d, ConstantDelay):
         bound = d.delay_s

@@ -1,4 +1,4 @@
-"""Delay profile specs: parsing SPEC strings and TOML profiles, printing, JSON round trips.
+"""Delay profile specs: parsing SPEC strings, TOML profiles and scenarios, printing, JSON.
 
 The grammar is in :mod:`common.channel.models` (and ``docs/channel.md``). Parsing is pure:
 files a spec names (a ``trace:PATH.csv``, a ``FILE.toml`` profile) are read by the
@@ -25,13 +25,16 @@ from common.channel.models import (
     GaussianDelay,
     GilbertElliottLoss,
     LossModel,
+    Profile,
     ReplayDelay,
+    Scenario,
+    ScenarioPhase,
     TraceDelay,
     UniformDelay,
 )
 from common.errors import UserError
 
-__all__ = ["DIRECTIONS", "describe", "format_spec", "parse_profile_argument"]
+__all__ = ["DIRECTIONS", "describe", "format_spec", "parse_profile_argument", "parse_scenario_toml"]
 
 #: Reads a file named by a spec: ``read_text(path) -> text``, raising ``UserError``.
 ReadText = Callable[[Path], str]
@@ -288,10 +291,16 @@ def parse_delay_spec(text: str, read_text: ReadText = no_files) -> ChannelProfil
     Returns:
         The profile.
     """
+    table = _spec_table(text, {})
+    return _profile_from_table(table, f"bad delay spec {text.strip()!r}", None, read_text)
+
+
+def _spec_table(text: Any, extra: Mapping[str, Any]) -> dict[str, Any]:
+    """The profile table of a SPEC: ``delay`` and its ``;key=value`` options, plus ``extra``."""
     if not isinstance(text, str) or not text.strip():
         raise UserError(f"bad delay spec {text!r}: empty")
     head, *opts = text.split(";")
-    table: dict[str, Any] = {"delay": head}
+    table: dict[str, Any] = {**extra, "delay": head}
     for opt in opts:
         key, sep, value = opt.partition("=")
         key = key.strip()
@@ -300,7 +309,7 @@ def parse_delay_spec(text: str, read_text: ReadText = no_files) -> ChannelProfil
         if key == "delay" or key in table:
             raise UserError(f"bad delay spec {text!r}: repeated option {key!r}")
         table[key] = value.strip()
-    return _profile_from_table(table, f"bad delay spec {text.strip()!r}", None, read_text)
+    return table
 
 
 def parse_profile_toml(
@@ -343,10 +352,85 @@ def parse_profile_toml(
     return out[0], out[1]
 
 
-def parse_profile_argument(
-    text: str, read_text: ReadText = no_files
-) -> tuple[ChannelProfile, ChannelProfile]:
-    """Parse a ``--delay`` argument: a SPEC or a path ending in ``.toml``.
+_PHASE_KEYS = ("at_s", "direction", *_PROFILE_KEYS)
+SCENARIO_PREFIX = "scenario:"
+
+
+def parse_scenario_toml(
+    text: str, path: str, read_text: ReadText = no_files
+) -> tuple[Scenario, Scenario]:
+    """Parse a scenario file: a TOML list of timed phases (``docs/scenarios.md``).
+
+    Each ``[[phase]]`` has ``at_s`` (its start since the channel's first message [s]), an
+    optional ``direction`` (``m2s``, ``s2m`` or ``both``, the default) and a profile:
+    ``delay`` is a SPEC with ``;key=value`` options, the other keys of a profile table
+    (``ordering``, ``loss``, ``duplicate``, ``min_delay_s``) may also stand on their own.
+    Phases are listed in time order; each direction needs a phase at ``at_s = 0``.
+    Relative trace paths are resolved against the file's directory.
+
+    Args:
+        text: The file's text.
+        path: The ``.toml`` file it came from.
+        read_text: Reads trace files it names.
+
+    Returns:
+        ``(m2s_scenario, s2m_scenario)``.
+    """
+    where = f"scenario file {path!r}"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{where}: bad TOML: {exc}") from None
+    unknown = sorted(set(data) - {"phase"})
+    if unknown:
+        raise UserError(f"{where}: unknown key {unknown[0]!r} (allowed: [[phase]] tables)")
+    tables = data.get("phase")
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
+        raise UserError(f"{where}: expected one or more [[phase]] tables")
+    phases: dict[str, list[ScenarioPhase]] = {d: [] for d in DIRECTIONS}
+    previous = 0.0
+    for n, table in enumerate(tables, start=1):
+        here = f"{where} phase {n}"
+        unknown = sorted(set(table) - set(_PHASE_KEYS))
+        if unknown:
+            raise UserError(
+                f"{here}: unknown key {unknown[0]!r} (allowed: {', '.join(_PHASE_KEYS)})"
+            )
+        if "at_s" not in table or "delay" not in table:
+            missing = "at_s" if "at_s" not in table else "delay"
+            raise UserError(f"{here}: missing key {missing!r}")
+        at_s = table["at_s"]
+        if isinstance(at_s, bool) or not isinstance(at_s, int | float) or not 0 <= at_s < math.inf:
+            raise UserError(f"{here}: at_s must be a number >= 0, got {at_s!r}")
+        at_s = float(at_s)
+        if at_s < previous:
+            raise UserError(
+                f"{here}: out of order (at_s = {at_s:g} comes after a phase at {previous:g}; "
+                "list phases in time order)"
+            )
+        previous = at_s
+        direction = table.get("direction", "both")
+        if direction not in ("m2s", "s2m", "both"):
+            raise UserError(f"{here}: direction must be m2s, s2m or both, got {direction!r}")
+        rest = {k: v for k, v in table.items() if k not in ("at_s", "direction", "delay")}
+        try:
+            spec_table = _spec_table(table["delay"], rest)
+        except UserError as exc:
+            raise UserError(f"{here}: {exc}") from None
+        profile = _profile_from_table(spec_table, here, Path(path).parent, read_text)
+        for d in DIRECTIONS if direction == "both" else (direction,):
+            if phases[d] and phases[d][-1].at_s == at_s:
+                raise UserError(f"{here}: a second {d} phase at at_s = {at_s:g}")
+            phases[d].append(ScenarioPhase(at_s, profile))
+    for d in DIRECTIONS:
+        if not phases[d] or phases[d][0].at_s != 0.0:
+            raise UserError(f"{where}: no {d} phase at at_s = 0 (each direction starts at 0)")
+    m2s, s2m = (Scenario(tuple(phases[d]), str(path)) for d in DIRECTIONS)
+    return m2s, s2m
+
+
+def parse_profile_argument(text: str, read_text: ReadText = no_files) -> tuple[Profile, Profile]:
+    """Parse a ``--delay`` argument: a SPEC, a path ending in ``.toml`` or ``scenario:FILE``.
 
     Args:
         text: The argument.
@@ -355,6 +439,11 @@ def parse_profile_argument(
     Returns:
         ``(m2s_profile, s2m_profile)``; a SPEC gives the same profile both ways.
     """
+    if isinstance(text, str) and text.strip().startswith(SCENARIO_PREFIX):
+        path = Path(text.strip().removeprefix(SCENARIO_PREFIX).strip())
+        if not str(path) or str(path) == ".":
+            raise UserError("scenario: needs a file, scenario:FILE.toml")
+        return parse_scenario_toml(read_text(path), str(path), read_text)
     if isinstance(text, str) and text.strip().lower().endswith(".toml"):
         path = Path(text.strip())
         return parse_profile_toml(read_text(path), str(path), read_text)
@@ -395,8 +484,14 @@ def format_loss_spec(loss: LossModel | None) -> str:
     return f"gilbert:{_fmt(loss.p)},{_fmt(loss.r)},{_fmt(loss.loss_good)},{_fmt(loss.loss_bad)}"
 
 
-def format_spec(profile: ChannelProfile) -> str:
-    """One-line SPEC of a profile (parseable by :func:`parse_delay_spec`, except inline traces)."""
+def format_spec(profile: Profile) -> str:
+    """One-line SPEC of a profile (parseable by :func:`parse_delay_spec`, except inline traces).
+
+    A scenario reads ``scenario:FILE.toml[0s SPEC | 3s SPEC]`` (for people; not parsed).
+    """
+    if isinstance(profile, Scenario):
+        phases = " | ".join(f"{p.at_s:g}s {format_spec(p.profile)}" for p in profile.phases)
+        return f"{SCENARIO_PREFIX}{profile.path}[{phases}]"
     parts = [format_delay_spec(profile.delay)]
     if profile.ordering != "independent":
         parts.append(f"ordering={profile.ordering}")
@@ -409,16 +504,20 @@ def format_spec(profile: ChannelProfile) -> str:
     return ";".join(parts)
 
 
-def describe(profile: ChannelProfile) -> dict[str, Any]:
+def describe(profile: Profile) -> dict[str, Any]:
     """JSON-able description of a profile (for logs, MCAP and the wire).
 
     Args:
-        profile: The profile.
+        profile: The profile (or scenario).
 
     Returns:
         A dict that :func:`profile_from_dict` turns back into an equal profile. Traces
-        carry their rows, so the file is not needed to rebuild them.
+        carry their rows, so the file is not needed to rebuild them. A scenario's has
+        ``spec`` and ``scenario``: its ``path`` and ``phases`` (``at_s`` and ``profile``).
     """
+    if isinstance(profile, Scenario):
+        phases = [{"at_s": p.at_s, "profile": describe(p.profile)} for p in profile.phases]
+        return {"spec": format_spec(profile), "scenario": {"path": profile.path, "phases": phases}}
     model = profile.delay
     delay: dict[str, Any]
     if isinstance(model, ConstantDelay):
@@ -479,17 +578,19 @@ _DELAY_FIELDS = {
 }
 
 
-def profile_from_dict(data: Mapping[str, Any]) -> ChannelProfile:
+def profile_from_dict(data: Mapping[str, Any]) -> Profile:
     """Inverse of :func:`describe` (the ``spec`` entry is ignored).
 
     Args:
         data: A dict as produced by :func:`describe`.
 
     Returns:
-        The profile.
+        The profile (or scenario).
     """
     if not isinstance(data, Mapping):
         raise UserError(f"profile must be an object, got {type(data).__name__}")
+    if "scenario" in data:
+        return _scenario_from_dict(data)
     allowed = {"spec", "delay", "loss", "duplicate_probability", "ordering", "min_delay_s"}
     unknown = sorted(set(data) - allowed)
     if unknown:
@@ -511,6 +612,24 @@ def profile_from_dict(data: Mapping[str, Any]) -> ChannelProfile:
         return ChannelProfile(**kwargs)
     except (TypeError, KeyError) as exc:
         raise UserError(f"profile: malformed ({exc})") from None
+
+
+def _scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
+    unknown = sorted(set(data) - {"spec", "scenario"})
+    if unknown:
+        raise UserError(f"scenario: unknown key {unknown[0]!r}")
+    body = data["scenario"]
+    if not isinstance(body, Mapping) or not isinstance(body.get("phases"), list):
+        raise UserError("scenario must be an object with a list of 'phases'")
+    phases = []
+    for p in body["phases"]:
+        if not isinstance(p, Mapping) or set(p) != {"at_s", "profile"}:
+            raise UserError("scenario phase must be an object with 'at_s' and 'profile'")
+        profile = profile_from_dict(p["profile"])
+        if isinstance(profile, Scenario):
+            raise UserError("a scenario phase cannot be a scenario")
+        phases.append(ScenarioPhase(_as_float(p["at_s"], "at_s"), profile))
+    return Scenario(tuple(phases), _as_str(body.get("path", ""), "path"))
 
 
 def _delay_from_dict(d: Any) -> DelayModel:

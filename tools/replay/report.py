@@ -19,7 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from common import analysis as an
-from common.channel.models import delay_upper_bound_s
+from common.channel.models import Scenario, delay_upper_bound_s
 from common.channel.spec import format_spec, profile_from_dict
 from common.messages import (
     DIRECTION_M2S,
@@ -77,6 +77,9 @@ def collect(
     sim = any(lf.role == "sim" for lf in logs)
     delays = {"m2s": an.DelayAccumulator(), "s2m": an.DelayAccumulator()}
     relay: dict[str, dict[str, Any]] = {}  # created on the first RelayRecord (8 MB each)
+    phases = {"m2s": an.PhaseSplit(), "s2m": an.PhaseSplit()}
+    # A simulator log has no phase records: its scenarios start with its first message.
+    sim_scenarios = _scenarios(logs) if any(lf.role == "sim" for lf in logs) else {}
     period_ns = round(dt_s * NS_PER_S)
     timing = {"master": an.LoopAccumulator(period_ns), "slave": an.LoopAccumulator(period_ns)}
     plot_m, plot_s = _Plot(), _Plot()
@@ -118,6 +121,15 @@ def collect(
             continue
         kind = (parts[2], parts[3])
         role = lf.role
+        if kind == ("relay", "phase") and isinstance(msg, dict):
+            with contextlib.suppress(KeyError, TypeError):
+                d = msg["direction"]
+                phases[d].phase(r.log_time_ns, int(msg["phase"]), float(msg["at_s"]), msg["spec"])
+            continue
+        if role == "sim" and kind[1] == "sent" and kind[0] in sim_scenarios:
+            for i, p in enumerate(sim_scenarios.pop(kind[0]).phases):
+                t_start = r.log_time_ns + round(p.at_s * NS_PER_S)
+                phases[kind[0]].phase(t_start, i, p.at_s, format_spec(p.profile))
         if isinstance(msg, MasterState):
             collector.master(msg.seq, msg.stamp_ns, msg.q_rad, msg.x_m, msg.p_e_rad)
             timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
@@ -138,6 +150,7 @@ def collect(
             relay[d]["realized"]._add(msg.stamp_ns - msg.t_in_ns)
             relay[d]["drawn"]._add(msg.drawn_delay_ns)
             relay[d]["late"]._add(max(msg.lateness_ns, 0))
+            phases[d].add(msg.t_in_ns, msg.stamp_ns - msg.t_in_ns, msg.drawn_delay_ns)
         elif isinstance(msg, Command | Feedback) and kind[0] in delays:
             d = kind[0]
             if kind[1] == "sent" and role in send_roles[d]:
@@ -152,6 +165,7 @@ def collect(
         "collector": collector,
         "delays": delays,
         "relay": relay,
+        "phases": phases,
         "timing": timing,
         "plot_m": plot_m,
         "plot_s": plot_s,
@@ -163,6 +177,17 @@ def collect(
         "other_topics": other_topics,
         "sim": sim,
     }
+
+
+def _scenarios(logs: Sequence[LogFile]) -> dict[str, Scenario]:
+    """The directions whose configured profile is a scenario."""
+    out = {}
+    for d, desc in profiles_of(logs).items():
+        with contextlib.suppress(Exception):
+            prof = profile_from_dict(desc)
+            if isinstance(prof, Scenario):
+                out[d] = prof
+    return out
 
 
 def sim_diverged(
@@ -249,6 +274,9 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
                 "drawn": accs["drawn"].stats(),
                 "lateness": accs["late"].stats(),
             }
+            split = acc["phases"][d].stats()
+            if split:
+                relay[d]["phases"] = split
     if relay:
         summary["relay"] = relay
     summary["loop_timing"] = {role: t.stats() for role, t in acc["timing"].items() if t.n}
