@@ -114,6 +114,7 @@ from plumbing.cliargs import (
     positive_int,
 )
 from plumbing.files import load_profiles
+from plumbing.live import add_live_argument, start_live, with_live
 from plumbing.pki import client_tls
 from plumbing.realtime import (
     install_shutdown_signals,
@@ -823,6 +824,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="mutual TLS with relay.pem/relay-key.pem/ca.pem of this teleop-certs directory "
         "plus role-based access control (needs --listen tls/HOST:PORT); default: insecure",
     )
+    add_live_argument(p)
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -892,7 +894,9 @@ def _run(args: argparse.Namespace) -> int:
         if not is_tls(listen):
             raise UserError(f"--security needs --listen tls/HOST:PORT, got {listen!r}")
         apply_relay_security(conf, load_identity(args.security, "relay"), pairs=args.pair)
-    elif not is_tls(listen):
+    # Bound before the recorder opens its file: a port in use must not cost an old log.
+    live = start_live(args.live, PROG)
+    if args.security is None and not is_tls(listen):
         log.warning("%s (%s)", INSECURE_WARNING, listen)
     recorder = None
     if args.record:
@@ -909,14 +913,19 @@ def _run(args: argparse.Namespace) -> int:
         }
         # batch 8 (as the stations): the writer holds the GIL for ~40 us at a time, not the
         # ~0.3 ms of the default 64, which the release thread waits out (lateness p99).
-        recorder = ThreadedRecorder(
-            args.record, metadata=metadata, max_queue=args.record_queue, batch=RECORDER_BATCH
-        )
+        try:
+            recorder = ThreadedRecorder(
+                args.record, metadata=metadata, max_queue=args.record_queue, batch=RECORDER_BATCH
+            )
+        except BaseException:
+            if live is not None:
+                live.close()
+            raise
     stop = threading.Event()
     restore = install_shutdown_signals(stop.set)
     relay = None
     try:
-        relay = _serve(args, listen, profiles, conf, recorder, stop)
+        relay = _serve(args, listen, profiles, conf, with_live(recorder, live), stop)
     finally:
         restore()
         if relay is not None:
@@ -924,6 +933,8 @@ def _run(args: argparse.Namespace) -> int:
                 print(line, flush=True)
             if not relay.timer_slack_ok:
                 log.warning("timer slack could not be set (release timing may be coarser)")
+        if live is not None:
+            live.close()
         rc = _close_recorder(recorder, relay, args.record)
     return rc if relay is not None else 1
 

@@ -28,6 +28,7 @@ __all__ = [
     "ReadStatus",
     "Record",
     "Records",
+    "channels_of",
     "decode_record",
     "iter_records",
     "read_metadata",
@@ -223,6 +224,40 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
             out[m.name] = dict(m.metadata)
     finally:
         f.close()
+    return out
+
+
+def channels_of(path: str | os.PathLike[str]) -> dict[str, tuple[str, str, str, bytes]]:
+    """Each topic's ``(message_encoding, schema_name, schema_encoding, schema_data)``.
+
+    From the summary of a finalized file, else from a linear scan (up to a torn tail).
+    """
+    from mcap.records import Channel, Schema  # noqa: PLC0415
+    from mcap.stream_reader import StreamReader  # noqa: PLC0415
+
+    schemas: dict[int, Any] = {}
+    channels: list[Any] = []
+    with _open(path) as f:
+        reader = _seeking_reader(f)
+        summary = reader.get_summary() if reader is not None else None
+        if summary is not None:
+            schemas, channels = dict(summary.schemas), list(summary.channels.values())
+        else:
+            try:
+                for rec in StreamReader(f).records:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        channels.append(rec)
+            except Exception:  # torn tail: what was read so far
+                pass
+    out = {}
+    for ch in channels:
+        schema = schemas.get(ch.schema_id)
+        if schema is None:
+            out[ch.topic] = (ch.message_encoding, "", "", b"")
+        else:
+            out[ch.topic] = (ch.message_encoding, schema.name, schema.encoding, schema.data)
     return out
 
 

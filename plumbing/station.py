@@ -35,6 +35,7 @@ from common.metrics import playout_summary
 from common.model.devices import Device, DeviceReading
 from common.records import Pair
 from plumbing.cliargs import UserErrorParser, positive_float
+from plumbing.live import add_live_argument, start_live, with_live
 from plumbing.pki import station_config_path
 from plumbing.realtime import (
     GIL_SWITCH_S,
@@ -115,6 +116,7 @@ def add_station_arguments(p: argparse.ArgumentParser) -> None:
         default=0,
         help="SCHED_FIFO priority of the loop thread (needs CAP_SYS_NICE; 0 = off, default)",
     )
+    add_live_argument(p)
 
 
 class _ZenohConfigAction(argparse.Action):
@@ -213,9 +215,17 @@ class Station:
         self.args = args
         self.conf = conf
         self.channels = channels
-        self.rec = ThreadedRecorder(
-            args.record, metadata=metadata, flush_period_s=0.25, batch=RECORDER_BATCH
-        )
+        # The live view binds its port first: a port in use must not cost the old log.
+        live = start_live(getattr(args, "live", None), name, rate_hz=1e9 / period_ns)
+        try:
+            rec = ThreadedRecorder(
+                args.record, metadata=metadata, flush_period_s=0.25, batch=RECORDER_BATCH
+            )
+        except BaseException:
+            if live is not None:
+                live.close()
+            raise
+        self.rec = with_live(rec, live)
         self.ch_rx = self.rec.register(*channels.receive)
         self.ch_tx = self.rec.register(*channels.send)
         self.ch_state = self.rec.register(*channels.state)

@@ -10,10 +10,16 @@ relay and loop timing) plus the message accounting per hop, and the report's fig
 master started its reference, with ``teleop-netem set`` exactly as a user would from
 another shell; the changes and their acknowledgements are in the summary.
 
+``--live [HOST:]PORT`` serves one Foxglove view of the whole session: each process runs
+its own live view on a free loopback port and the demo republishes them on PORT
+(:class:`plumbing.live.LiveMerge`), each station's topics from the station, the relay's
+records and scenario phases from the relay, everyone's ``/log``.
+
 Usage::
 
     teleop-demo --out DIR [--duration-s S] [--delay SPEC] [--method NAME]
                 [--listen tcp/127.0.0.1:7447] [--set k=v ...] [--change AT_S=SPEC ...]
+                [--live [HOST:]PORT]
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,12 +44,14 @@ from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe
 from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
 from plumbing.files import load_config, load_profiles
+from plumbing.live import LiveMerge, add_live_argument, start_live
 from plumbing.logread import decode_record, iter_records
 from plumbing.zenoh_io import DEFAULT_LISTEN, validate_endpoint
 from tools.cli import format_summary
 
 NAME = "teleop-demo"
 STOP_TIMEOUT_S = 10.0
+LIVE_URL = re.compile(r"live view on (ws://\S+)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="AT_S=SPEC",
         help="teleop-netem set --delay SPEC, AT_S seconds into the master's run (repeatable)",
     )
+    add_live_argument(p)
     return p
 
 
@@ -123,6 +133,21 @@ def _apply_changes(
         with (out / "changes.log").open("a") as log:
             log.write(f"{t:.3f} s: {' '.join(cmd)}\n{r.stdout}{r.stderr}")
     return done
+
+
+def _follow_live(merge: LiveMerge, out: Path, procs: dict[str, subprocess.Popen]) -> None:
+    """Follow each process's live view (its URL is on its stderr) in one merged view."""
+    pending = dict(procs)
+    t_end = time.monotonic() + 30.0
+    while pending and time.monotonic() < t_end:
+        for name, proc in list(pending.items()):
+            found = LIVE_URL.search((out / f"{name}.stderr").read_text(errors="replace"))
+            if found or proc.poll() is not None:
+                del pending[name]
+            if found:
+                # the relay's copies of the stations' topics would show every message twice
+                merge.follow(found.group(1), ("/sent", "/delivered") if name == "relay" else ())
+        time.sleep(0.01)
 
 
 def _start(cmd: list[str], out: Path, name: str) -> subprocess.Popen:
@@ -289,6 +314,11 @@ def run(args: argparse.Namespace) -> int:
     ]
     if args.duration_s is not None:
         master_cmd += ["--duration-s", str(args.duration_s)]
+    live = start_live(args.live, NAME)  # first: a port in use is bad input, nothing started
+    merge = LiveMerge(live) if live is not None else None
+    if live is not None:
+        for cmd in (relay_cmd, slave_cmd, master_cmd):
+            cmd += ["--live", "127.0.0.1:0"]
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     rc = 0
@@ -296,6 +326,8 @@ def run(args: argparse.Namespace) -> int:
         procs["relay"] = _start(relay_cmd, out, "relay")
         procs["slave"] = _start(slave_cmd, out, "slave")
         procs["master"] = _start(master_cmd, out, "master")
+        if merge is not None:
+            _follow_live(merge, out, procs)
         changes = _apply_changes(args.change, args, out, out / "master.stderr", procs["master"])
         try:
             rc_master = procs["master"].wait(
@@ -313,6 +345,9 @@ def run(args: argparse.Namespace) -> int:
         for name in ("master", "slave", "relay"):
             if name in procs:
                 stop_process(procs[name])
+        if merge is not None:
+            merge.close()
+            live.close()
     if rc:
         return rc
     from tools.plots import plot_log  # noqa: PLC0415

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from common.errors import UserError
 from plumbing.cliargs import UserErrorParser, guarded, nonneg_float, positive_float
+from plumbing.live import add_live_argument
 from tools.cli import format_summary
 from tools.replay.info import format_info, info
 from tools.replay.reading import open_logs, total_messages
@@ -97,6 +98,7 @@ def build_parser() -> UserErrorParser:
     )  # noqa: E501
     s.add_argument("--stats", metavar="FILE.json", help="write the timing summary here")
     s.add_argument("--congestion", choices=("block", "drop"), default="block")
+    add_live_argument(s)
 
     s = sub.add_parser("resim", help="re-simulate on the recorded delays")
     s.add_argument("files", nargs="+", metavar="FILE")

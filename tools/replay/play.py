@@ -3,7 +3,8 @@
 What ``ros2 bag play`` users expect: ``--rate``, ``--start-offset``, ``--duration``,
 ``--topics`` / ``--exclude-topics`` (globs), ``--loop``, ``--remap OLD=NEW``,
 ``--start-paused``, pause/resume with Enter or a put on ``teleop/replay/control``. A
-read-ahead thread keeps chunk decoding off the timing path.
+read-ahead thread keeps chunk decoding off the timing path. ``--live [HOST:]PORT`` streams
+the records into Foxglove instead (``docs/live.md``), with their recorded log times.
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ import numpy as np
 import zenoh
 
 from common.errors import UserError
-from plumbing.logread import iter_records
+from plumbing.live import start_live
+from plumbing.logread import channels_of, iter_records
 from plumbing.realtime import set_timer_slack_ns
+from plumbing.recorder import LOG_TOPIC
 from plumbing.zenoh_io import validate_endpoint, zenoh_config
 from tools.replay.info import info
 from tools.replay.reading import NS_PER_S, LogFile, merged, open_logs
@@ -76,6 +79,8 @@ class Player:
         self.lateness: list[int] = []
         self.published = 0
         self.errors = 0
+        # log time of the record being published [ns] (a loop shifts it past the end)
+        self.t_log_ns = 0
         self._reader_error: BaseException | None = None
 
     def _wanted(self, topic: str) -> bool:
@@ -109,7 +114,7 @@ class Player:
                         break
                     last = t
                     topic = self.remap.get(r.topic, r.topic)
-                    self._put((t - t_begin + shift, topic, r.data))
+                    self._put((t - t_begin + shift, topic, r.data, t + shift))
                 if not self.loop:
                     break
                 shift += (last - t_begin) + 1
@@ -167,7 +172,7 @@ class Player:
                 item = self.queue.get()
                 if item is None:
                     break
-                dt_log, topic, data = item
+                dt_log, topic, data, self.t_log_ns = item
                 if not self.unpaused.is_set():
                     p0 = clock()
                     while not self.unpaused.wait(0.1):
@@ -248,11 +253,39 @@ def _parse_remap(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
+def _live_channels(live: Any, logs: Sequence[LogFile], remap: dict[str, str]) -> dict[str, int]:
+    """The logs' channels (topics remapped) registered on the live view: topic -> id."""
+    ids: dict[str, int] = {LOG_TOPIC: live._log_channel}  # the view's own /log channel
+    for lf in logs:
+        for topic, (encoding, schema_name, schema_encoding, schema) in channels_of(lf.path).items():
+            name = remap.get(topic, topic)
+            if name not in ids:
+                ids[name] = live.register_raw(name, schema_name, schema_encoding, schema, encoding)
+    return ids
+
+
 def play(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``play`` subcommand: open Zenoh, start the control channels, run the player."""
+    """The ``play`` subcommand: open Zenoh and/or the live view, run the player.
+
+    With ``--live`` alone nothing goes to Zenoh; with ``--connect``, ``--listen`` or
+    ``--mode`` as well, both get every record.
+    """
     logs = open_logs(args.files)
     remap = _parse_remap(args.remap)
-    session = _zenoh_session(args)
+    live = start_live(args.live, PROG)
+    try:
+        return _play(args, logs, remap, live)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _play(
+    args: argparse.Namespace, logs: Sequence[LogFile], remap: dict[str, str], live: Any
+) -> dict[str, Any]:
+    use_zenoh = live is None or bool(args.connect or args.listen or args.mode)
+    session = _zenoh_session(args) if use_zenoh else None
+    live_ids = _live_channels(live, logs, remap) if live is not None else {}
     pubs: dict[str, Any] = {}
     lock = threading.Lock()
     congestion = (
@@ -260,6 +293,10 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
     )
 
     def publish(topic: str, data: bytes) -> None:
+        if live is not None:
+            live.write(live_ids[topic], player.t_log_ns, data)
+        if session is None:
+            return
         pub = pubs.get(topic)
         if pub is None:
             with lock:
@@ -284,7 +321,7 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
     )
     # Declare publishers up front: a publisher's first put is slow.
     with contextlib.suppress(Exception):
-        for name in info(logs, scan=False)["merged"]["topics"]:
+        for name in info(logs, scan=False)["merged"]["topics"] if session is not None else ():
             if player._wanted(name):
                 t = remap.get(name, name)
                 pubs[t] = session.declare_publisher(t, express=True, congestion_control=congestion)
@@ -297,7 +334,7 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
         if cmd == "stop":
             player.stop.set()
 
-    sub = session.declare_subscriber(args.control_key, control)
+    sub = session.declare_subscriber(args.control_key, control) if session is not None else None
     if args.stdin_control and sys.stdin and sys.stdin.isatty():
 
         def keys() -> None:
@@ -316,10 +353,11 @@ def play(args: argparse.Namespace) -> dict[str, Any]:
         time.sleep(args.wait_s)
         summary = player.run()
     finally:
-        with contextlib.suppress(Exception):
-            sub.undeclare()
-        for p in pubs.values():
+        if session is not None:
             with contextlib.suppress(Exception):
-                p.undeclare()
-        session.close()
+                sub.undeclare()
+            for p in pubs.values():
+                with contextlib.suppress(Exception):
+                    p.undeclare()
+            session.close()
     return summary
