@@ -100,6 +100,7 @@ def test_view_serves_both_subprotocols_and_decimates_state(subprotocol):
         live.close()
 
 
+@pytest.mark.slow
 def test_port_in_use_and_bad_live_are_one_line_exit_2(tmp_path):
     blocker = socket.create_server(("127.0.0.1", 0))
     port = blocker.getsockname()[1]
@@ -191,6 +192,7 @@ def test_demo_live_view_has_the_whole_session_decodable(tmp_path):
     assert decoded >= 1000
 
 
+@pytest.mark.slow
 def test_replay_play_live_streams_the_recorded_records(tmp_path):
     log = tmp_path / "sim.mcap"
     assert sim_main(["--duration-s", "1", "--mcap", str(log)]) == 0

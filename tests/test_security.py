@@ -525,6 +525,7 @@ def _status(pki: Path, endpoint: str) -> dict:
         return json.loads(reply.ok.payload.to_string())
 
 
+@pytest.mark.slow
 def test_only_admin_changes_a_secure_relays_profile(pki, secure_relay, tmp_path):
     endpoint, relay = secure_relay
     netem = [PY, "-m", "netem.relay", "set", "--connect", endpoint, "--security", str(pki)]
