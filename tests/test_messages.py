@@ -120,7 +120,7 @@ def test_golden_command_schema():
     spec = spec_of(Command)
     assert spec.schema_name == "teleop_msgs/msg/Command"
     assert spec.schema_text == GOLDEN_COMMAND_SCHEMA
-    assert spec.size == 116
+    assert spec.size == 148
 
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES)
