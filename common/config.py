@@ -322,6 +322,9 @@ class ForceConfig:
     wave_impedance_scale: float = 3.0
     # Cut-off of the slave's low-pass on the waves it receives. [Hz]
     wave_filter_hz: float = 5.0
+    # Impedance matching at the master's wave port (a damper b between the master and the
+    # port, so that the port reflects no wave); false: the plain wave transform.
+    wave_matching: bool = True
     # Wave and TDPA slaves pull their reference toward the master's delayed position at this
     # rate (drift compensation). [1/s]
     drift_rate_1_s: float = 1.0

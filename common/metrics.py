@@ -51,6 +51,17 @@ SUMMARY_KEYS = (
     "sim_duration_s",
     "wall_s",
 )
+# The contact keys printed after them when a run has them (an object, a force method).
+FORCE_SUMMARY_KEYS = (
+    "force_error_rms_n",
+    "force_error_max_n",
+    "penetration_max_m",
+    "contact_force_mean_n",
+    "display_force_mean_n",
+    "contact_losses",
+    "rfob_error_rms_n",
+    "passivity_min_j",
+)
 
 
 def _rms(a: np.ndarray) -> float:

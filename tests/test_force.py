@@ -54,9 +54,11 @@ def test_handle_force_inverts_the_jacobian_transpose():
     assert all(math.isnan(v) for v in handle_force((1.0, 2.0, 2.0, 4.0), (1.0, 1.0)))
 
 
-def test_wave_energy_bookkeeping_matches_the_power_flow():
+@pytest.mark.parametrize("matched", [True, False])
+def test_wave_energy_bookkeeping_matches_the_power_flow(matched):
     """Each port's power equals (u^2 - v^2)/2, and the energy in the channel (in minus out)
-    equals the energy of the waves in flight, never negative, for a constant delay."""
+    equals the energy of the waves in flight, never negative, for a constant delay; the
+    matching damper only dissipates."""
     rng = np.random.default_rng(0)
     b, dt, delay = 0.2, 1e-3, 50
     kp, kd = (2.0, 2.0), (0.2, 0.2)
@@ -66,11 +68,16 @@ def test_wave_energy_bookkeeping_matches_the_power_flow():
     e_m = e_s = 0.0
     for _ in range(2000):
         dq_m = tuple(rng.normal(0.0, 0.5, 2))
-        f_m, u_m = wave_master(b, v_line[0], dq_m)
-        p_m = f_m[0] * dq_m[0] + f_m[1] * dq_m[1]
+        f_m, u_m, dx_p = wave_master(b, v_line[0], dq_m, matched)
+        p_m = f_m[0] * dx_p[0] + f_m[1] * dx_p[1]
         assert p_m == pytest.approx(
             sum(u * u - v * v for u, v in zip(u_m, v_line[0], strict=True)) / 2
         )
+        # what the master puts in minus what enters the channel: the damper's loss
+        p_hand = f_m[0] * dq_m[0] + f_m[1] * dq_m[1]
+        assert p_hand - p_m >= -1e-12
+        if not matched:
+            assert dx_p == dq_m
         f_s, w_sd, v_s, x_sd = wave_slave(b, u_line[0], x_sd, x_sd, q_s, dq_s, kp, kd, 0.0, dt)
         p_s = f_s[0] * w_sd[0] + f_s[1] * w_sd[1]
         assert p_s == pytest.approx(
@@ -137,7 +144,9 @@ def test_force_methods_track_in_free_space(method):
     cfg = resolve(None, [], method=method)
     s = summarize(run(cfg, *load_profiles(PAPER)))
     assert s["stable"]
-    assert s["final_error_rad"] < 0.05
+    # wave without the master's impedance matching rang here: 26 mrad RMS, 14 mrad final
+    assert s["delay_aligned_rms_rad"] < 0.005
+    assert s["final_error_rad"] < 1e-3
 
 
 def test_smo_fr_presses_the_soft_object_and_on_scara():

@@ -115,6 +115,23 @@ def test_report_reproduces_sim_summary_exactly(sim_log, tmp_path):
         assert (tmp_path / name).stat().st_size > 1000
 
 
+def test_report_of_a_press_reproduces_the_contact_metrics(tmp_path):
+    """A teleop-sim press against the wall: the report's contact keys are the simulator's,
+    and it draws force.png."""
+    d = tmp_path / "press"
+    d.mkdir()
+    argv = ["--method", "smo-fr", "--environment", "wall", "--reference", "press"]
+    argv += ["--set", "reference.press_hold_s=1", "--set", "reference.hold_s=0.5"]
+    argv += ["--mcap", str(d / "sim.mcap"), "--summary", str(d / "sim.json"), "--quiet"]
+    assert sim_main(argv) == 0
+    assert main(["report", str(d / "sim.mcap"), "--out", str(tmp_path / "r")]) == 0
+    sim = json.loads((d / "sim.json").read_text())
+    rep = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert sim["contact_s"] > 0.5
+    assert _diff(sim, rep, SIM_ONLY_WALL) == {}
+    assert (tmp_path / "r" / "force.png").stat().st_size > 1000
+
+
 def test_report_lossy_fifo_run_exactly(lossy_log, tmp_path):
     out = tmp_path / "r"
     assert main(["report", str(lossy_log / "sim.mcap"), "--out", str(out), "--no-plots"]) == 0

@@ -8,8 +8,9 @@ from typing import Any
 
 from common.channel.models import ChannelProfile
 from common.channel.spec import DIRECTIONS
+from common.control.controllers import FORCE_METHODS
 from common.errors import UserError
-from common.metrics import SUMMARY_KEYS
+from common.metrics import FORCE_SUMMARY_KEYS, SUMMARY_KEYS
 from plumbing.files import load_profiles
 
 PAPER_DELAY = "gaussian:0.5,0.025"
@@ -83,7 +84,10 @@ def check_output(path: str | None, what: str) -> None:
 def format_summary(summary: dict[str, Any]) -> str:
     """Human-readable lines of the main keys."""
     lines = []
-    for key in SUMMARY_KEYS:
+    keys = SUMMARY_KEYS
+    if summary.get("environment", "free") != "free" or summary.get("method") in FORCE_METHODS:
+        keys = (*keys, *FORCE_SUMMARY_KEYS)
+    for key in keys:
         v = summary.get(key)
         lines.append(f"{key:24s} {v:.6g}" if isinstance(v, float) else f"{key:24s} {v}")
     return "\n".join(lines)

@@ -524,14 +524,17 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
         out: Directory to write into.
 
     Returns:
-        ``path.png``, ``joints.png``, ``delays.png``, ``playout.png`` in ``out``.
+        ``path.png``, ``joints.png``, ``delays.png``, ``playout.png`` in ``out``, and
+        ``force.png`` for an object or a force-reflecting method.
     """
     title = (
         f"{summary.get('robot')}, {summary.get('method')}, delay "
         f"{summary.get('delay_m2s')} / {summary.get('delay_s2m')}"
     )
-    m = np.asarray(acc["plot_m"].rows, dtype=float).reshape(-1, 9)
-    s = np.asarray(acc["plot_s"].rows, dtype=float).reshape(-1, 5)
+    # master: stamp, q, x, q_ref, x_ref, f_display, passivity; slave: stamp, q, x,
+    # f_contact, f_ext_hat, penetration, passivity
+    m = np.asarray(acc["plot_m"].rows, dtype=float).reshape(-1, 12)
+    s = np.asarray(acc["plot_s"].rows, dtype=float).reshape(-1, 11)
     t0 = m[0, 0] if len(m) else (s[0, 0] if len(s) else 0.0)
     paths = []
     fig = _figure(6.0, 5.5)
@@ -642,4 +645,38 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
         f"Receiver playout delay (receiver clock minus sender clock)\n{title}", fontsize="medium"
     )
     paths.append(_save(fig, out / "playout.png"))
+
+    from common.control.controllers import FORCE_METHODS  # noqa: PLC0415
+
+    if summary.get("environment", "free") != "free" or summary.get("method") in FORCE_METHODS:
+        paths.append(_save(_log_force_figure(m, s, t0, title), out / "force.png"))
     return paths
+
+
+def _log_force_figure(m: np.ndarray, s: np.ndarray, t0: float, title: str) -> Figure:
+    """``force.png`` from logs: displayed vs contact force, penetration, port energies."""
+    fig = _figure(8.0, 7.0)
+    ax_f, ax_p, ax_e = fig.subplots(3, 1, sharex=True)
+    tm, ts = (m[:, 0] - t0) / NS_PER_S, (s[:, 0] - t0) / NS_PER_S
+    ax_f.plot(ts, np.hypot(s[:, 5], s[:, 6]), "-", color=SLAVE_COLOR, lw=1.4,
+              label="contact at the slave")  # fmt: skip
+    ax_f.plot(tm, np.hypot(m[:, 9], m[:, 10]), "--", color=MASTER_COLOR, lw=1.2,
+              label="displayed at the master")  # fmt: skip
+    ax_f.plot(ts, np.hypot(s[:, 7], s[:, 8]), ":", color="0.3", lw=1.0,
+              label="slave's estimate (sent back)")  # fmt: skip
+    ax_f.set_ylabel("|force| [N]", fontsize="small")
+    ax_f.legend(loc="best", fontsize="x-small")
+    ax_p.plot(ts, 1e3 * np.nan_to_num(s[:, 9]), color=SLAVE_COLOR, lw=1.2)
+    ax_p.set_ylabel("penetration [mm]", fontsize="small")
+    if np.isfinite(m[:, 11]).any() or np.isfinite(s[:, 10]).any():
+        ax_e.plot(tm, m[:, 11], color=MASTER_COLOR, lw=1.2, label="master port")
+        ax_e.plot(ts, s[:, 10], color=SLAVE_COLOR, lw=1.2, label="slave port")
+        ax_e.legend(loc="best", fontsize="x-small")
+    else:
+        _note(ax_e, "no energy observer (pf, smo-fr)")
+    ax_e.set_ylabel("energy [J]", fontsize="small")
+    ax_e.set_xlabel("time [s]")
+    for ax in (ax_f, ax_p, ax_e):
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(f"Force reflection (log)\n{title}", fontsize="medium")
+    return fig

@@ -220,6 +220,8 @@ class _Types:
             return _cython_type(ann) + " "
         if ann == "float":
             return "double "
+        if ann == "bool":
+            return "bint "
         if ann in ("list", "tuple", "dict", "str", "bytes"):  # Cython types these itself
             return ann + " "
         if ann in self.classes:

@@ -188,6 +188,7 @@ class Controller:
     local_gains: Any  # smo-fr: the slave's PD on the prediction (Gains)
     wave_b: float  # wave impedance [N m s/rad]
     wave_pole: float  # exp(-2 pi f Ts) of the master's wave low-pass [-]
+    wave_matched: bool  # wave: impedance matching at the master's port
     model: Any  # smo-fr: the slave's model (kinematics of the predicted handle)
     surface_limits: tuple  # smo-fr: (threshold [N], k_min, k_max [N/m], rate [m/period])
 
@@ -209,6 +210,7 @@ class Controller:
         local_gains: Gains | None = None,
         wave_b: float = 0.0,
         wave_pole: float = 0.0,
+        wave_matched: bool = True,
         model: Any = None,
         surface_limits: tuple = (0.02, 50.0, 3000.0, 5e-5),
     ) -> None:
@@ -231,6 +233,7 @@ class Controller:
         self.local_gains = local_gains if local_gains is not None else gains
         self.wave_b = wave_b
         self.wave_pole = wave_pole
+        self.wave_matched = wave_matched
         self.model = model
         self.surface_limits = surface_limits
 
@@ -393,8 +396,8 @@ class Controller:
                 a_f * prev[1] + (1.0 - a_f) * g * fb.wave_v[0],
                 a_f * prev[2] + (1.0 - a_f) * g * fb.wave_v[1],
             )
-            f_m, u_m = wave_master(b, v, dq_m)
-            energy: float = prev[0] + dt * (f_m[0] * dq_m[0] + f_m[1] * dq_m[1])
+            f_m, u_m, dx_p = wave_master(b, v, dq_m, self.wave_matched)
+            energy: float = prev[0] + dt * (f_m[0] * dx_p[0] + f_m[1] * dx_p[1])
             new = ControllerState(
                 state.smo, state.aligned, state.history, state.cdob, (energy, v[0], v[1])
             )
@@ -504,6 +507,7 @@ def make_controller(
     local_omega_n_rad_s: float = 30.0,
     wave_impedance_scale: float = 3.0,
     wave_filter_hz: float = 5.0,
+    wave_matched: bool = True,
     model: Any = None,
     surface_limits: tuple = (0.02, 50.0, 3000.0, 0.05),
 ) -> Controller:
@@ -529,6 +533,7 @@ def make_controller(
         local_omega_n_rad_s: smo-fr's slave PD on the prediction. [rad/s]
         wave_impedance_scale: wave impedance over that PD's damping. [-]
         wave_filter_hz: cut-off of the low-pass on the received waves. [Hz]
+        wave_matched: impedance matching at the master's wave port.
         model: smo-fr: the slave's model (its handle kinematics).
         surface_limits: smo-fr: contact threshold [N], stiffness range [N/m] and the
             rendered surface's speed limit [m/s].
@@ -576,6 +581,7 @@ def make_controller(
         local_gains=pd_gains(J_nom, local_omega_n_rad_s, 1.0),
         wave_b=wave_impedance_scale * max(contact.kd),
         wave_pole=math.exp(-2.0 * math.pi * wave_filter_hz * dt_s),
+        wave_matched=wave_matched,
         model=model,
         surface_limits=(threshold, k_min, k_max, rate_m_s * dt_s),
     )

@@ -196,16 +196,34 @@ def wave_slave(
 
 
 @cython.ccall
-def wave_master(b: float, v: Pair, dq_m: Pair) -> tuple:
-    """The master's wave port: ``(F_m, u_m)``.
+def wave_master(b: float, v: Pair, dq_m: Pair, matched: bool) -> tuple:
+    """The master's wave port: ``(F_m, u_m, dx_p)``.
 
     ``F_m`` is the force on the master's port (the master displays ``-F_m``), ``u_m`` the
-    wave it sends.
+    wave it sends, ``dx_p`` the port's velocity (the channel's power there is
+    ``F_m . dx_p = (u^2 - v^2)/2``).
+
+    Unmatched, the port moves with the master (``dx_p = dq_m``): ``F_m = b dq_m - sqrt(2b) v``,
+    ``u_m = sqrt(2b) dq_m - v``, so a master held still reflects every wave it receives
+    (``u_m = -v``). ``matched`` puts a damper ``b`` between the master and the port
+    (Niemeyer & Slotine, IJRR 23(9) 2004, impedance matching): the port then presents ``b``
+    to the channel and reflects nothing, ``F_m = b dq_m / 2 - sqrt(b/2) v``,
+    ``u_m = sqrt(b/2) dq_m``, ``dx_p = dq_m / 2 + v / sqrt(2b)``; the damper dissipates
+    ``F_m (dq_m - dx_p) = b (dq_m - dx_p)^2 >= 0``. Without it, under a long delay the waves
+    bounce between a gripped master and a free slave as a slowly decaying oscillation.
     """
+    if matched:
+        rb2: float = math.sqrt(0.5 * b)
+        r_2b: float = 1.0 / math.sqrt(2.0 * b)
+        return (
+            (0.5 * b * dq_m[0] - rb2 * v[0], 0.5 * b * dq_m[1] - rb2 * v[1]),
+            (rb2 * dq_m[0], rb2 * dq_m[1]),
+            (0.5 * dq_m[0] + r_2b * v[0], 0.5 * dq_m[1] + r_2b * v[1]),
+        )
     r2b: float = math.sqrt(2.0 * b)
     f0: float = b * dq_m[0] - r2b * v[0]
     f1: float = b * dq_m[1] - r2b * v[1]
-    return (f0, f1), (r2b * dq_m[0] - v[0], r2b * dq_m[1] - v[1])
+    return (f0, f1), (r2b * dq_m[0] - v[0], r2b * dq_m[1] - v[1]), dq_m
 
 
 @cython.ccall

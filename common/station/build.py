@@ -101,6 +101,7 @@ def controller_from_config(
         local_omega_n_rad_s=c.force.local_omega_n_rad_s,
         wave_impedance_scale=c.force.wave_impedance_scale,
         wave_filter_hz=c.force.wave_filter_hz,
+        wave_matched=c.force.wave_matching,
         model=nominal_robot(c) if c.run.method == "smo-fr" else None,
         surface_limits=(
             c.force.contact_threshold_n,

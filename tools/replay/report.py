@@ -145,7 +145,10 @@ def collect(
             collector.master(msg.seq, msg.stamp_ns, msg.q_rad, msg.x_m, msg.p_e_rad)
             force_m[msg.seq] = (*msg.f_display_n, msg.passivity_j)
             timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
-            plot_m.add((msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m))
+            plot_m.add(
+                (msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m,
+                 *msg.f_display_n, msg.passivity_j)
+            )  # fmt: skip
         elif isinstance(msg, SlaveState):
             collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_pos)
             force_s.append(
@@ -153,7 +156,10 @@ def collect(
                  msg.passivity_j)
             )  # fmt: skip
             timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
-            plot_s.add((msg.stamp_ns, *msg.q_rad, *msg.x_m))
+            plot_s.add(
+                (msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.f_contact_n, *msg.f_ext_hat_n,
+                 msg.penetration_m, msg.passivity_j)
+            )  # fmt: skip
             last_slave = msg
         elif isinstance(msg, PlayoutState):
             d = "m2s" if msg.direction == DIRECTION_M2S else "s2m"
