@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -22,9 +23,13 @@ import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 
+from common.config import resolve
 from common.errors import UserError
 from common.messages import MasterState, by_schema_name
+from common.sim import run as sim_run
+from common.summary import summarize
 from netem.probe import free_port
+from plumbing.files import load_profiles
 from plumbing.live import (
     LEGACY_SUBPROTOCOL,
     SUBPROTOCOL,
@@ -132,12 +137,18 @@ def test_port_in_use_and_bad_live_are_one_line_exit_2(tmp_path):
         blocker.close()
 
 
+PRESS = ["--method", "smo-fr", "--environment", "wall", "--reference", "press"]
+PRESS += ["--set", "reference.press_hold_s=2", "--set", "reference.hold_s=1"]
+
+
 @pytest.mark.slow
 def test_demo_live_view_has_the_whole_session_decodable(tmp_path):
-    """While teleop-demo --live runs, a foxglove.websocket.v1 client sees the command,
-    feedback and state channels and >= 1,000 messages in 4 s, all CDR decodable."""
+    """While teleop-demo --live runs (smo-fr pressing the wall), a foxglove.websocket.v1
+    client sees the command, feedback and state channels and >= 1,000 messages in 4 s, all
+    CDR decodable; the networked press is stable, its force error within 2x of teleop-sim's
+    on the same profile."""
     port = free_port()
-    cmd = [sys.executable, "-m", "tools.demo", "--out", str(tmp_path), "--duration-s", "10"]
+    cmd = [sys.executable, "-m", "tools.demo", "--out", str(tmp_path), *PRESS]
     cmd += ["--live", str(port), "--listen", f"tcp/127.0.0.1:{free_port()}", "--rt-priority", "0"]
     demo = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, cwd=ROOT
@@ -190,6 +201,14 @@ def test_demo_live_view_has_the_whole_session_decodable(tmp_path):
         assert getattr(standard, "seq", None) == getattr(ours, "seq", None)
         decoded += 1
     assert decoded >= 1000
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    sets = [*PRESS[-3::2], "environment.kind=wall"]
+    cfg = resolve(None, sets, method="smo-fr", reference="press")
+    sim = summarize(sim_run(cfg, *load_profiles("gaussian:0.5,0.025")))
+    assert summary["stable"], summary
+    assert summary["contact_s"] > 1.0
+    assert summary["force_error_rms_n"] <= 2.0 * sim["force_error_rms_n"]
 
 
 @pytest.mark.slow
