@@ -127,8 +127,12 @@ with zenoh.open(conf) as s:
             f = vec_fields[int(rng.integers(len(vec_fields)))]
             v = list(getattr(c, f)); v[int(rng.integers(2))] = float(rng.choice([1e300, -1e300]))
             return dataclasses.replace(c, **{f: tuple(v)}, stamp_ns=now).encode(), "out-of-range"
-        if cat == "replay":  # a captured command, >= 150 ms old, byte for byte
-            old = [d for t, m, d in cs if m.seq + 150 <= c.seq and m.epoch == master_epoch]
+        if cat == "replay":  # a captured command, 150 ms to 1 s old, byte for byte
+            # (no older: near the slave's 2 s age limit it would be too-old, not not-newer)
+            old = [
+                d for t, m, d in cs
+                if c.seq - 1000 <= m.seq <= c.seq - 150 and m.epoch == master_epoch
+            ]
             return old[int(rng.integers(len(old)))], "not-newer"
         if cat == "out-of-order":
             seq = max(0, c.seq - int(rng.integers(150, 1000)))
