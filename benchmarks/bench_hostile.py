@@ -43,7 +43,7 @@ def payloads(kind: str, n: int, rng: np.random.Generator) -> list[bytes]:
                 (0.1, 0.1),
                 1,
                 (0.0, 0.0),
-                0.0,
+                (0.0, 0.0),
                 0.0,
             )
         )

@@ -60,7 +60,7 @@ def write_log(path: Path, messages: int) -> float:
             )
             fb = Feedback(t, 1, i, j, 0, 1, float(j), q, q, q, q, 0, q, q, q, q, 0.0).encode()
             w(ch["fs"], t, fb)
-            c = Command(t, 1, i, q, q, q, q, q, 0, q, 0.0, 0.0).encode()
+            c = Command(t, 1, i, q, q, q, q, q, 0, q, q, 0.0).encode()
             w(ch["cs"], t, c)
             state = MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1, 0, q, 0.0)
             w(ch["ms"], t, state.encode())

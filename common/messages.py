@@ -315,10 +315,10 @@ class Command(Message):
     kd_nms_per_rad: Vec2
     # Bit 0: COMMAND_FLAG_SLAVE_DOB, 1: _SLAVE_RFOB, 2: _WAVE, 3: _TDPA.
     flags: UInt64
-    # Wave variable u_m of the wave method [sqrt(N·m·rad/s)], and its impedance b
-    # [N·m·s/rad] (0 otherwise).
+    # Wave variable u_m of the wave method [sqrt(N·m·rad/s)], and its impedance b per
+    # joint [N·m·s/rad] (0 otherwise).
     wave_u: Vec2
-    wave_b: Float64
+    wave_b_nms_per_rad: Vec2
     # TDPA: energy that entered the network at the master so far [J] (0 otherwise).
     energy_j: Float64
 
@@ -482,6 +482,8 @@ class PlayoutState(Message):
     spread_ns: Float64
     # Sum over released messages of release minus arrival time [ns].
     added_ns_sum: Float64
+    # Messages in the buffer now, waiting for their release (the buffer level).
+    buffered: UInt64
 
 
 @cython.dataclasses.dataclass(frozen=True)

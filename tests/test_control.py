@@ -74,7 +74,7 @@ def _run_joint(robot_kind, use_dob, steps=3000, disturbance=(0.0, 0.0), sine=(0.
             u_seq.append(u)
             q_log.append(q.copy())
         cmd = Command(
-            k * DT_NS, 1, k, u, (0, 0), (0, 0), (0, 0), (0, 0), int(use_dob), (0, 0), 0.0, 0.0
+            k * DT_NS, 1, k, u, (0, 0), (0, 0), (0, 0), (0, 0), int(use_dob), (0, 0), (0, 0), 0.0
         )
         state, reason = slave_receive(sp, state, cmd, k * DT_NS)
         assert reason == ""
@@ -314,7 +314,7 @@ def _cmd(seq, tau=(0.0, 0.0), epoch=1, stamp=None):
         (0, 0),
         1,
         (0.0, 0.0),
-        0.0,
+        (0.0, 0.0),
         0.0,
     )
 
@@ -360,9 +360,9 @@ def test_watchdog_holds_and_resumes():
 
 def test_blend_commands_is_linear_between_two_commands():
     a = Command(5, 1, 7, (1.0, -2.0), (0.1, 0.2), (0.0, 1.0), (10.0, 20.0), (1.0, 2.0), 1,
-                (0.2, 0.0), 0.5, 1.0)  # fmt: skip
+                (0.2, 0.0), (0.5, 0.5), 1.0)  # fmt: skip
     b = Command(6, 1, 9, (3.0, 2.0), (0.3, 0.0), (2.0, -1.0), (30.0, 0.0), (3.0, 0.0), 0,
-                (0.6, 0.4), 0.9, 3.0)  # fmt: skip
+                (0.6, 0.4), (0.9, 0.9), 3.0)  # fmt: skip
     assert blend_commands(a, b, 0.0) is a
     m = blend_commands(a, b, 0.25)
     assert (m.seq, m.stamp_ns, m.epoch, m.flags) == (7, 5, 1, 1)  # a's identity

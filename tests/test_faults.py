@@ -478,7 +478,7 @@ total = int(rate_hz * duration_s)
 payloads = [
     Command(stamp_ns=t + (n // per_tick) * 1_000_000, epoch=12345, seq=n, tau_nm=(0.0, 0.0),
             q_ref_rad=(0.1, 0.2), dq_ref_rad_s=(0.0, 0.0), kp_nm_per_rad=(1.0, 1.0),
-            kd_nms_per_rad=(0.1, 0.1), flags=1, wave_u=(0.0, 0.0), wave_b=0.0,
+            kd_nms_per_rad=(0.1, 0.1), flags=1, wave_u=(0.0, 0.0), wave_b_nms_per_rad=(0.0, 0.0),
             energy_j=0.0).encode()
     for n in range(total)
 ]

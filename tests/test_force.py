@@ -60,7 +60,7 @@ def test_wave_energy_bookkeeping_matches_the_power_flow(matched):
     equals the energy of the waves in flight, never negative, for a constant delay; the
     matching damper only dissipates."""
     rng = np.random.default_rng(0)
-    b, dt, delay = 0.2, 1e-3, 50
+    b, dt, delay = (0.2, 0.5), 1e-3, 50
     kp, kd = (2.0, 2.0), (0.2, 0.2)
     u_line, v_line = [(0.0, 0.0)] * delay, [(0.0, 0.0)] * delay
     x_sd = q_s = (0.0, 0.0)
@@ -147,6 +147,16 @@ def test_force_methods_track_in_free_space(method):
     # wave without the master's impedance matching rang here: 26 mrad RMS, 14 mrad final
     assert s["delay_aligned_rms_rad"] < 0.005
     assert s["final_error_rad"] < 1e-3
+
+
+def test_wave_impedance_is_per_joint_so_a_light_joint_is_not_overdamped():
+    """SCARA: one wave impedance for both joints (the heavy joint's, 26 times the light
+    one's) made the light master joint's rendered damper unstable at 1 kHz (104 N RMS of
+    displayed force in free space); per joint it is a wave teleoperator's drag."""
+    cfg = resolve(None, [], method="wave", robot="scara")
+    s = summarize(run(cfg, *load_profiles(PAPER)))
+    assert s["stable"]
+    assert s["force_error_rms_n"] < 20.0
 
 
 def test_smo_fr_presses_the_soft_object_and_on_scara():

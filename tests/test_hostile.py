@@ -135,7 +135,7 @@ def hostile_command(rng: np.random.Generator, t_ns: int, last_seq: int, epoch: i
         kd_nms_per_rad=vec(rng, 5.0),
         flags=int(rng.integers(0, 1 << 63)),
         wave_u=vec(rng, 1.0),
-        wave_b=0.0,
+        wave_b_nms_per_rad=(0.0, 0.0),
         energy_j=0.0,
     )
 
@@ -289,7 +289,7 @@ def test_slave_replay_and_reorder_are_judged_by_the_playout(sp):
         kd_nms_per_rad=(1.0, 1.0),
         flags=0,
         wave_u=(0.0, 0.0),
-        wave_b=0.0,
+        wave_b_nms_per_rad=(0.0, 0.0),
         energy_j=0.0,
     )
     seqs = [1, 2, 3, 3, 2, 10, 4, 11]

@@ -38,7 +38,7 @@ GOLDEN_COMMAND = Command(
     kd_nms_per_rad=(1.5, 0.0),
     flags=1,
     wave_u=(0.0, 0.0),
-    wave_b=0.0,
+    wave_b_nms_per_rad=(0.0, 0.0),
     energy_j=0.0,
 )
 # Hand-computed XCDR1 little endian (IEEE 754 doubles written out byte by byte).
@@ -60,7 +60,8 @@ GOLDEN_COMMAND_HEX = (
     "0100000000000000"  # flags = 1
     "0000000000000000"  # wave_u[0] = 0.0
     "0000000000000000"  # wave_u[1] = 0.0
-    "0000000000000000"  # wave_b = 0.0
+    "0000000000000000"  # wave_b_nms_per_rad[0] = 0.0
+    "0000000000000000"  # wave_b_nms_per_rad[1] = 0.0
     "0000000000000000"  # energy_j = 0.0
 )
 GOLDEN_COMMAND_SCHEMA = """\
@@ -74,7 +75,7 @@ float64[2] kp_nm_per_rad
 float64[2] kd_nms_per_rad
 uint64 flags
 float64[2] wave_u
-float64 wave_b
+float64[2] wave_b_nms_per_rad
 float64 energy_j
 """
 
@@ -120,7 +121,7 @@ def test_golden_command_schema():
     spec = spec_of(Command)
     assert spec.schema_name == "teleop_msgs/msg/Command"
     assert spec.schema_text == GOLDEN_COMMAND_SCHEMA
-    assert spec.size == 148
+    assert spec.size == 156
 
 
 @pytest.mark.parametrize("cls", MESSAGE_TYPES)

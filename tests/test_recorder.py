@@ -36,7 +36,7 @@ GOLDEN_COMMAND = Command(
     kd_nms_per_rad=(1.5, 0.0),
     flags=1,
     wave_u=(0.0, 0.0),
-    wave_b=0.0,
+    wave_b_nms_per_rad=(0.0, 0.0),
     energy_j=0.0,
 )
 
@@ -341,7 +341,7 @@ WRITER = textwrap.dedent(
 
     DATA = Command(
         -2, 7, 2, (1.0, -2.0), (0.5, 0.0), (0.25, -0.0), (100.0, 2.0), (1.5, 0.0), 1, (0.0, 0.0),
-        0.0, 0.0,
+        (0.0, 0.0), 0.0,
     )
     path, mode = sys.argv[1], sys.argv[2]
     stop = threading.Event()

@@ -31,7 +31,7 @@ def write_2khz_log(path: Path) -> Path:
         b = rec.register(k.s2m_delivered, Feedback)
         for i in range(SECONDS * RATE_HZ):
             t = 10**12 + i * 1_000_000
-            rec.write(a, t, Command(t, 1, i, z, z, z, z, z, 0, z, 0.0, 0.0).encode())
+            rec.write(a, t, Command(t, 1, i, z, z, z, z, z, 0, z, z, 0.0).encode())
             rec.write(
                 b,
                 t + 500_000,

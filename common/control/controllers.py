@@ -128,7 +128,7 @@ class ControlOutput:
     p_est: Pair  # the slave position estimate the law used [rad]
     w_est: Pair  # the slave velocity estimate the law used [rad/s]
     wave_u: Pair = ZERO  # wave: the wave variable sent
-    wave_b: float = 0.0  # wave: its impedance [N m s/rad]
+    wave_b: Pair = ZERO  # wave: its impedance per joint [N m s/rad]
     energy_j: float = 0.0  # TDPA: energy into the network at the master so far [J]
     passivity_j: float = math.nan  # TDPA: the master's observer; wave: channel energy in [J]
 
@@ -186,7 +186,7 @@ class Controller:
     cdob_zoh: tuple
     contact_gains: Any  # pf, wave, tdpa: the slave's position PD (Gains)
     local_gains: Any  # smo-fr: the slave's PD on the prediction (Gains)
-    wave_b: float  # wave impedance [N m s/rad]
+    wave_b: Pair  # wave impedance per joint [N m s/rad]
     wave_pole: float  # exp(-2 pi f Ts) of the master's wave low-pass [-]
     wave_matched: bool  # wave: impedance matching at the master's port
     model: Any  # smo-fr: the slave's model (kinematics of the predicted handle)
@@ -208,7 +208,7 @@ class Controller:
         cdob_cutoff_rad_s: float = 100.0,
         contact_gains: Gains | None = None,
         local_gains: Gains | None = None,
-        wave_b: float = 0.0,
+        wave_b: Pair = ZERO,
         wave_pole: float = 0.0,
         wave_matched: bool = True,
         model: Any = None,
@@ -260,7 +260,7 @@ class Controller:
         if self.method in ("pf", "wave", "tdpa"):
             d |= {"slave_kp": list(self.contact_gains.kp), "slave_kd": list(self.contact_gains.kd)}
         if self.method == "wave":
-            d["wave_b"] = self.wave_b
+            d["wave_b"] = list(self.wave_b)
         return d
 
     def init(self, q0: Pair) -> ControllerState:
@@ -421,7 +421,7 @@ class Controller:
         )
         return new, ControlOutput(
             ZERO, q_m, dq_m, kp_s, kd_s, FLAG_SLAVE_RFOB | FLAG_TDPA, disp, inp.p_d, inp.w_d,
-            ZERO, 0.0, e_in, w,
+            ZERO, ZERO, e_in, w,
         )  # fmt: skip
 
     @cython.ccall
@@ -579,7 +579,7 @@ def make_controller(
         cdob_cutoff_rad_s=cdob_cutoff_rad_s,
         contact_gains=contact,
         local_gains=pd_gains(J_nom, local_omega_n_rad_s, 1.0),
-        wave_b=wave_impedance_scale * max(contact.kd),
+        wave_b=(wave_impedance_scale * contact.kd[0], wave_impedance_scale * contact.kd[1]),
         wave_pole=math.exp(-2.0 * math.pi * wave_filter_hz * dt_s),
         wave_matched=wave_matched,
         model=model,

@@ -153,7 +153,7 @@ def rfob_step(
 
 @cython.ccall
 def wave_slave(
-    b: float,
+    b: Pair,
     u: Pair,
     x_sd: Pair,
     q_ref: Pair,
@@ -164,7 +164,7 @@ def wave_slave(
     drift_rate: float,
     dt_s: float,
 ) -> tuple:
-    """The slave's wave port for one period.
+    """The slave's wave port for one period (per joint, impedance ``b[i]``).
 
     Its PD ``F_s = kp (x_sd - q) + kd (dx_sd - dq)`` and the wave relation
     ``dx_sd = (sqrt(2b) u - F_s)/b`` are solved together; the reference also drifts toward
@@ -174,14 +174,15 @@ def wave_slave(
         ``(F_s, dx_sd, v_s, x_sd next)``: the PD torque [N m], the reference velocity
         [rad/s], the returned wave and the next reference [rad].
     """
-    r2b: float = math.sqrt(2.0 * b)
-    r2_b: float = math.sqrt(2.0 / b)
     out_f = [0.0, 0.0]
     out_v = [0.0, 0.0]
     out_w = [0.0, 0.0]
     out_x = [0.0, 0.0]
     for i in (0, 1):
-        w: float = (r2b * u[i] - kp[i] * (x_sd[i] - q[i]) + kd[i] * dq[i]) / (b + kd[i])
+        bi: float = b[i]
+        r2b: float = math.sqrt(2.0 * bi)
+        r2_b: float = math.sqrt(2.0 / bi)
+        w: float = (r2b * u[i] - kp[i] * (x_sd[i] - q[i]) + kd[i] * dq[i]) / (bi + kd[i])
         f: float = kp[i] * (x_sd[i] - q[i]) + kd[i] * (w - dq[i])
         out_f[i] = f
         out_w[i] = w
@@ -196,8 +197,8 @@ def wave_slave(
 
 
 @cython.ccall
-def wave_master(b: float, v: Pair, dq_m: Pair, matched: bool) -> tuple:
-    """The master's wave port: ``(F_m, u_m, dx_p)``.
+def wave_master(b: Pair, v: Pair, dq_m: Pair, matched: bool) -> tuple:
+    """The master's wave port, per joint with impedance ``b[i]``: ``(F_m, u_m, dx_p)``.
 
     ``F_m`` is the force on the master's port (the master displays ``-F_m``), ``u_m`` the
     wave it sends, ``dx_p`` the port's velocity (the channel's power there is
@@ -212,18 +213,26 @@ def wave_master(b: float, v: Pair, dq_m: Pair, matched: bool) -> tuple:
     ``F_m (dq_m - dx_p) = b (dq_m - dx_p)^2 >= 0``. Without it, under a long delay the waves
     bounce between a gripped master and a free slave as a slowly decaying oscillation.
     """
+    b0: float = b[0]
+    b1: float = b[1]
     if matched:
-        rb2: float = math.sqrt(0.5 * b)
-        r_2b: float = 1.0 / math.sqrt(2.0 * b)
+        h0: float = math.sqrt(0.5 * b0)
+        h1: float = math.sqrt(0.5 * b1)
         return (
-            (0.5 * b * dq_m[0] - rb2 * v[0], 0.5 * b * dq_m[1] - rb2 * v[1]),
-            (rb2 * dq_m[0], rb2 * dq_m[1]),
-            (0.5 * dq_m[0] + r_2b * v[0], 0.5 * dq_m[1] + r_2b * v[1]),
+            (0.5 * b0 * dq_m[0] - h0 * v[0], 0.5 * b1 * dq_m[1] - h1 * v[1]),
+            (h0 * dq_m[0], h1 * dq_m[1]),
+            (
+                0.5 * dq_m[0] + v[0] / math.sqrt(2.0 * b0),
+                0.5 * dq_m[1] + v[1] / math.sqrt(2.0 * b1),
+            ),
         )
-    r2b: float = math.sqrt(2.0 * b)
-    f0: float = b * dq_m[0] - r2b * v[0]
-    f1: float = b * dq_m[1] - r2b * v[1]
-    return (f0, f1), (r2b * dq_m[0] - v[0], r2b * dq_m[1] - v[1]), dq_m
+    r0: float = math.sqrt(2.0 * b0)
+    r1: float = math.sqrt(2.0 * b1)
+    return (
+        (b0 * dq_m[0] - r0 * v[0], b1 * dq_m[1] - r1 * v[1]),
+        (r0 * dq_m[0] - v[0], r1 * dq_m[1] - v[1]),
+        dq_m,
+    )
 
 
 @cython.ccall

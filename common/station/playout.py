@@ -189,7 +189,7 @@ class Playout:
             stamp_ns, seq, direction, self.position, self.offset_ns, self.target_ns,
             self.received, self.late, self.duplicate, self.released, self.skipped,
             self.repeated, self.interpolated, self.stretched, self.reanchors,
-            self.implausible, self.gap_ns, self._spread(), self.added_ns_sum,
+            self.implausible, self.gap_ns, self._spread(), self.added_ns_sum, len(self._items),
         )  # fmt: skip
 
     @cython.ccall

@@ -291,7 +291,7 @@ def blend_commands(a: Command, b: Command, frac: float) -> Command:
         (f * d0[0] + g * d1[0], f * d0[1] + g * d1[1]),
         a.flags,
         (f * a.wave_u[0] + g * b.wave_u[0], f * a.wave_u[1] + g * b.wave_u[1]),
-        a.wave_b,
+        a.wave_b_nms_per_rad,
         f * a.energy_j + g * b.energy_j,
     )
 
@@ -409,7 +409,7 @@ def slave_step(
         r: float = state.cmd_rate
         x_sd = fs.q_sd if fs.port_on else (float(q[0]), float(q[1]))
         dt: float = params.dob.dt_s
-        if cflags & COMMAND_FLAG_WAVE and cmd.wave_b > 0.0:
+        if cflags & COMMAND_FLAG_WAVE and cmd.wave_b_nms_per_rad[0] > 0.0:
             # received waves scaled by sqrt(playout rate): no energy from a warped delay
             g: float = math.sqrt(r)
             a_f: float = params.wave_pole
@@ -419,7 +419,7 @@ def slave_step(
             )
             wave_u = u
             tau_ref, w_sd, wave_v, q_sd = wave_slave(
-                cmd.wave_b, u, x_sd, qr, q, dq, kp, kd, params.drift_rate, dt
+                cmd.wave_b_nms_per_rad, u, x_sd, qr, q, dq, kp, kd, params.drift_rate, dt
             )
             port_on = True
             prev = fs.observer_j if math.isfinite(fs.observer_j) else 0.0
