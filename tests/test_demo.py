@@ -11,10 +11,12 @@ from pathlib import Path
 import pytest
 
 from common.config import resolve
+from common.messages import PlayoutState
 from common.sim import run as sim_run
 from common.summary import summarize
 from netem.probe import free_port
 from plumbing.files import load_profiles
+from plumbing.logread import iter_records
 from tools.demo import main as demo_main
 
 SETS = ["reference.draw_s=6", "reference.hold_s=3"]
@@ -54,6 +56,16 @@ def test_demo_tracks_like_the_simulator(tmp_path):
         assert 0.0 <= summary["loop_within_tolerance_fraction"][role] <= 1.0
 
 
+def reanchor_gaps_s(log: Path, topic: str) -> list[float]:
+    """The hold before each re-anchor of a receiver's playout, from its logged records [s]."""
+    records = [PlayoutState.decode(r.data) for r in iter_records(log, [topic])]
+    return [
+        prev.gap_ns / 1e9
+        for prev, cur in zip(records, records[1:], strict=False)
+        if cur.reanchors > prev.reanchors
+    ]
+
+
 @pytest.mark.slow
 def test_demo_under_a_profile_change_tracks_like_the_simulator_on_its_trace(tmp_path):
     """``teleop-netem set --delay constant:1.0`` 4 s into the run (a step up in the middle
@@ -65,8 +77,14 @@ def test_demo_under_a_profile_change_tracks_like_the_simulator_on_its_trace(tmp_
     (change,) = summary["profile_changes"]
     assert change["rc"] == 0
     assert 4.0 <= change["at_s"] < 4.5
-    for d in ("m2s", "s2m"):
-        assert summary["playout"][d]["reanchors"] == 1
+    # One re-anchor each way ends the step's gap (about 0.5 s of silence). A scheduler stall
+    # of the loaded host can hold a receiver for over 20 ms too and end in a re-anchor of
+    # its own: that one follows a short gap, never a step's.
+    for d, station in (("m2s", "slave"), ("s2m", "master")):
+        gaps = reanchor_gaps_s(out / f"{station}.mcap", f"teleop/default/{station}/playout")
+        assert len(gaps) == summary["playout"][d]["reanchors"]
+        assert len([g for g in gaps if g >= 0.3]) == 1, gaps
+        assert all(g < 0.2 for g in gaps if g < 0.3), gaps
     assert summary["stable"]
     assert summary["final_error_rad"] < 1e-3
     logs = [str(out / f"{n}.mcap") for n in ("master", "slave", "relay")]
@@ -76,7 +94,8 @@ def test_demo_under_a_profile_change_tracks_like_the_simulator_on_its_trace(tmp_
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     sim = json.loads((out / "resim" / "summary.json").read_text())
-    assert sim["playout"]["m2s"]["reanchors"] == 1
+    # the resim sees the delays the relay recorded: the step, and a stall only if the relay had it
+    assert 1 <= sim["playout"]["m2s"]["reanchors"] <= summary["playout"]["m2s"]["reanchors"]
     assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]
     assert sim["delay_aligned_rms_rad"] <= 2.0 * summary["delay_aligned_rms_rad"]
 
