@@ -40,7 +40,7 @@ from netem.relay import ADMIN_KEY
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 RATE_HZ = 1000.0
-PAD = b"x" * 84  # probe 16 B + 84 B = 100 B, about a Command
+PAD = b"x" * 84  # probe 16 B + 84 B = 100 B, a message of a station's size (Command: 156 B)
 
 
 def cpu_s(pid: int) -> float:

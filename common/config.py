@@ -320,7 +320,7 @@ class ForceConfig:
     local_omega_n_rad_s: float = 30.0
     # Wave impedance b of the wave variables, as a multiple of that PD's damping. [-]
     wave_impedance_scale: float = 3.0
-    # Cut-off of the slave's low-pass on the waves it receives. [Hz]
+    # Cut-off of the low-pass each end applies to the waves it receives. [Hz]
     wave_filter_hz: float = 5.0
     # Impedance matching at the master's wave port (a damper b between the master and the
     # port, so that the port reflects no wave); false: the plain wave transform.

@@ -791,7 +791,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=nonneg_int,
         default=DEFAULT_MAX_PAYLOAD_BYTES,
         help="payloads larger than this are not forwarded (counted as oversize); 0 = no "
-        "limit (default %(default)s; the largest teleop message is 228 bytes)",
+        "limit (default %(default)s; the largest teleop message is 252 bytes)",
     )
     p.add_argument(
         "--record-queue",

@@ -207,7 +207,7 @@ def install_shutdown_signals(
     """Route SIGTERM along the same path as SIGINT so ``finally: rec.close()`` runs.
 
     Python's default SIGTERM ends the process without running ``finally`` blocks, so
-    the MCAP file loses its summary (``shared/reference/mcap.md`` §2). With this
+    the MCAP file loses its summary (docs/logs.md, what a kill loses). With this
     handler the first signal calls ``callback`` (e.g. ``stop_event.set``: the loop ends
     at its next check, the cleanest exit) or, without a callback, raises
     ``KeyboardInterrupt`` in the main thread. A second signal always raises

@@ -20,6 +20,7 @@ import pytest
 from common.config import Config
 from common.messages import (
     CDR_LE_HEADER,
+    COMMAND_FLAG_WAVE,
     Command,
     Feedback,
     MasterState,
@@ -174,7 +175,18 @@ def _has_nan(msg) -> bool:
 
 def test_encode_rejects_out_of_range_fields():
     good = Command(
-        0, 1, 2, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0), (0.1, 0.1), 0, (0.0, 0.0), 0.0, 0.0
+        0,
+        1,
+        2,
+        (0.0, 0.0),
+        (0.0, 0.0),
+        (0.0, 0.0),
+        (1.0, 1.0),
+        (0.1, 0.1),
+        0,
+        (0.0, 0.0),
+        (0.0, 0.0),
+        0.0,
     )
     for bad in (
         {"seq": -1},
@@ -315,6 +327,33 @@ def test_slave_replay_and_reorder_are_judged_by_the_playout(sp):
     assert dict(state.reject_reasons)["not-newer"] == dict(before).get("not-newer", 0) + 1
     assert dict(state.reject_reasons)["implausible-seq"] == 1
     assert state.cmd_pos < 500
+
+
+def test_slave_rejects_bad_wave_fields_and_survives_a_zero_impedance(sp):
+    """The wave fields are checked like the others; a wave command with a zero impedance on
+    one joint is not run as a wave port (it would divide by zero)."""
+    base = dict(
+        epoch=5, tau_nm=(0.0, 0.0), q_ref_rad=(0.1, 0.1), dq_ref_rad_s=(0.0, 0.0),
+        kp_nm_per_rad=(10.0, 10.0), kd_nms_per_rad=(1.0, 1.0), flags=COMMAND_FLAG_WAVE,
+        wave_u=(0.0, 0.0), wave_b_nms_per_rad=(1.0, 1.0), energy_j=0.0,
+    )  # fmt: skip
+    state = slave_init(sp, (0.0, 0.0), 1)
+    for bad, reason in (
+        ({"wave_u": (math.nan, 0.0)}, "non-finite"),
+        ({"wave_b_nms_per_rad": (1.0, math.inf)}, "non-finite"),
+        ({"energy_j": math.nan}, "non-finite"),
+        ({"wave_b_nms_per_rad": (-1.0, 1.0)}, "out-of-range"),
+        ({"wave_b_nms_per_rad": (1.0, 1e5)}, "out-of-range"),
+    ):
+        assert (
+            check_command(sp, state, Command(stamp_ns=T0, seq=1, **{**base, **bad}), T0) == reason
+        )
+    zero = {**base, "wave_b_nms_per_rad": (1.0, 0.0)}
+    for k in range(200):
+        t = T0 + k * 1_000_000
+        cmd = Command(stamp_ns=t, seq=k, **zero)
+        state, out = slave_period(sp, state, t, 0, [(t, cmd)], READING)
+    assert all(math.isfinite(v) for v in out.tau)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -182,11 +182,16 @@ def check_command(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns
     """
     v: float  # a C double when compiled
     # (Not a starred tuple of the fields: Cython 3.3 types its items as the fields' type.)
-    vectors = (cmd.tau_nm, cmd.q_ref_rad, cmd.dq_ref_rad_s, cmd.kp_nm_per_rad, cmd.kd_nms_per_rad)
+    vectors = (
+        cmd.tau_nm, cmd.q_ref_rad, cmd.dq_ref_rad_s, cmd.kp_nm_per_rad, cmd.kd_nms_per_rad,
+        cmd.wave_u, cmd.wave_b_nms_per_rad,
+    )  # fmt: skip
     for pair in vectors:
         for v in pair:
             if not math.isfinite(v):
                 return "non-finite"
+    if not math.isfinite(cmd.energy_j):
+        return "non-finite"
     tl, al = params.max_command_torque_nm, params.max_command_angle_rad
     for v in cmd.tau_nm:
         if abs(v) > tl:
@@ -197,7 +202,7 @@ def check_command(params: SlaveParams, state: SlaveCoreState, cmd: Command, t_ns
     for v in cmd.dq_ref_rad_s:
         if abs(v) > MAX_COMMAND_SPEED_RAD_S:
             return "out-of-range"
-    for pair in (cmd.kp_nm_per_rad, cmd.kd_nms_per_rad):
+    for pair in (cmd.kp_nm_per_rad, cmd.kd_nms_per_rad, cmd.wave_b_nms_per_rad):
         for v in pair:
             if v < 0.0 or v > 1e4:
                 return "out-of-range"
@@ -409,7 +414,8 @@ def slave_step(
         r: float = state.cmd_rate
         x_sd = fs.q_sd if fs.port_on else (float(q[0]), float(q[1]))
         dt: float = params.dob.dt_s
-        if cflags & COMMAND_FLAG_WAVE and cmd.wave_b_nms_per_rad[0] > 0.0:
+        wb = cmd.wave_b_nms_per_rad
+        if cflags & COMMAND_FLAG_WAVE and wb[0] > 0.0 and wb[1] > 0.0:
             # received waves scaled by sqrt(playout rate): no energy from a warped delay
             g: float = math.sqrt(r)
             a_f: float = params.wave_pole
@@ -419,7 +425,7 @@ def slave_step(
             )
             wave_u = u
             tau_ref, w_sd, wave_v, q_sd = wave_slave(
-                cmd.wave_b_nms_per_rad, u, x_sd, qr, q, dq, kp, kd, params.drift_rate, dt
+                wb, u, x_sd, qr, q, dq, kp, kd, params.drift_rate, dt
             )
             port_on = True
             prev = fs.observer_j if math.isfinite(fs.observer_j) else 0.0
