@@ -173,21 +173,24 @@ def _has_nan(msg) -> bool:
     return False
 
 
+# A valid command's fields but its stamp and seq.
+BASE = dict(
+    epoch=5,
+    tau_nm=(0.0, 0.0),
+    q_ref_rad=(0.1, 0.1),
+    dq_ref_rad_s=(0.0, 0.0),
+    kp_nm_per_rad=(10.0, 10.0),
+    kd_nms_per_rad=(1.0, 1.0),
+    flags=0,
+    wave_u=(0.0, 0.0),
+    wave_b_nms_per_rad=(0.0, 0.0),
+    energy_j=0.0,
+)
+
+
 def test_encode_rejects_out_of_range_fields():
-    good = Command(
-        0,
-        1,
-        2,
-        (0.0, 0.0),
-        (0.0, 0.0),
-        (0.0, 0.0),
-        (1.0, 1.0),
-        (0.1, 0.1),
-        0,
-        (0.0, 0.0),
-        (0.0, 0.0),
-        0.0,
-    )
+    good = Command(stamp_ns=0, seq=2, **BASE)
+    assert Command.decode(good.encode()) == good
     for bad in (
         {"seq": -1},
         {"seq": 1 << 64},
@@ -292,37 +295,25 @@ def test_slave_counts_every_hostile_command(sp, seed):
 def test_slave_replay_and_reorder_are_judged_by_the_playout(sp):
     """Reordered commands are fine until their place is passed; a duplicate of a held seq
     and a replay of a played one are rejected; a forged far-away seq too."""
-    base = dict(
-        epoch=5,
-        tau_nm=(0.0, 0.0),
-        q_ref_rad=(0.1, 0.1),
-        dq_ref_rad_s=(0.0, 0.0),
-        kp_nm_per_rad=(10.0, 10.0),
-        kd_nms_per_rad=(1.0, 1.0),
-        flags=0,
-        wave_u=(0.0, 0.0),
-        wave_b_nms_per_rad=(0.0, 0.0),
-        energy_j=0.0,
-    )
     seqs = [1, 2, 3, 3, 2, 10, 4, 11]
-    payloads = [Command(stamp_ns=T0, seq=s, **base).encode() for s in seqs]
+    payloads = [Command(stamp_ns=T0, seq=s, **BASE).encode() for s in seqs]
     state, malformed, accepted, reasons = run_slave(sp, payloads, lambda i: T0)
     assert [ac.seq for _, ac, _ in accepted] == [1, 2, 3, 10, 4, 11]
     assert reasons == {"duplicate": 2}
     assert malformed == 0
-    stale = Command(stamp_ns=T0 - sp.max_command_age_ns - 1, seq=12, **base)
-    future = Command(stamp_ns=T0 + sp.max_command_age_ns + 1, seq=13, **base)
+    stale = Command(stamp_ns=T0 - sp.max_command_age_ns - 1, seq=12, **BASE)
+    future = Command(stamp_ns=T0 + sp.max_command_age_ns + 1, seq=13, **BASE)
     assert check_command(sp, state, stale, T0) == "too-old"
     assert check_command(sp, state, future, T0) == "from-future"
     # once the playout has passed seq 2, a replay of it is late
     for k in range(1, 400):
         t = T0 + k * 1_000_000
-        cmd = Command(stamp_ns=t, seq=11 + k, **base)
+        cmd = Command(stamp_ns=t, seq=11 + k, **BASE)
         state, _ = slave_period(sp, state, t, 0, [(t, cmd)], READING)
     t = T0 + 400 * 1_000_000
     before = state.reject_reasons
-    replay = Command(stamp_ns=t, seq=2, **base)
-    forged = Command(stamp_ns=t, seq=2**63, **base)
+    replay = Command(stamp_ns=t, seq=2, **BASE)
+    forged = Command(stamp_ns=t, seq=2**63, **BASE)
     state, _ = slave_period(sp, state, t, 0, [(t, replay), (t, forged)], READING)
     assert dict(state.reject_reasons)["not-newer"] == dict(before).get("not-newer", 0) + 1
     assert dict(state.reject_reasons)["implausible-seq"] == 1
@@ -332,11 +323,7 @@ def test_slave_replay_and_reorder_are_judged_by_the_playout(sp):
 def test_slave_rejects_bad_wave_fields_and_survives_a_zero_impedance(sp):
     """The wave fields are checked like the others; a wave command with a zero impedance on
     one joint is not run as a wave port (it would divide by zero)."""
-    base = dict(
-        epoch=5, tau_nm=(0.0, 0.0), q_ref_rad=(0.1, 0.1), dq_ref_rad_s=(0.0, 0.0),
-        kp_nm_per_rad=(10.0, 10.0), kd_nms_per_rad=(1.0, 1.0), flags=COMMAND_FLAG_WAVE,
-        wave_u=(0.0, 0.0), wave_b_nms_per_rad=(1.0, 1.0), energy_j=0.0,
-    )  # fmt: skip
+    base = {**BASE, "flags": COMMAND_FLAG_WAVE, "wave_b_nms_per_rad": (1.0, 1.0)}
     state = slave_init(sp, (0.0, 0.0), 1)
     for bad, reason in (
         ({"wave_u": (math.nan, 0.0)}, "non-finite"),

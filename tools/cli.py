@@ -8,7 +8,7 @@ from typing import Any
 
 from common.channel.models import ChannelProfile
 from common.channel.spec import DIRECTIONS
-from common.control.controllers import FORCE_METHODS
+from common.control.controllers import shows_force
 from common.errors import UserError
 from common.metrics import FORCE_SUMMARY_KEYS, SUMMARY_KEYS
 from plumbing.files import load_profiles
@@ -85,7 +85,7 @@ def format_summary(summary: dict[str, Any]) -> str:
     """Human-readable lines of the main keys."""
     lines = []
     keys = SUMMARY_KEYS
-    if summary.get("environment", "free") != "free" or summary.get("method") in FORCE_METHODS:
+    if shows_force(summary.get("environment", "free"), summary.get("method")):
         keys = (*keys, *FORCE_SUMMARY_KEYS)
     for key in keys:
         v = summary.get(key)

@@ -24,6 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from common.channel.spec import format_spec
+from common.control.controllers import shows_force
 from common.metrics import at_position
 from common.sim import SimResult
 from common.units import NS_PER_S
@@ -140,7 +141,7 @@ def plot_run(result: SimResult, out_dir: Path, prefix: str = "") -> list[Path]:
         _save(_delays_figure(result, title), out_dir / f"{prefix}delays.png"),
         _save(_playout_figure(result, title), out_dir / f"{prefix}playout.png"),
         *(
-            [_save(_force_figure(result, title), out_dir / f"{prefix}force.png")]
+            [_save(_run_force_figure(result, title), out_dir / f"{prefix}force.png")]
             if _has_force(result)
             else []
         ),
@@ -149,49 +150,56 @@ def plot_run(result: SimResult, out_dir: Path, prefix: str = "") -> list[Path]:
 
 def _has_force(result: SimResult) -> bool:
     """An object to touch, or a force-reflecting method."""
-    from common.control.controllers import FORCE_METHODS  # noqa: PLC0415
-
-    cfg = result.config
-    return cfg.environment.kind != "free" or cfg.run.method in FORCE_METHODS
+    return shows_force(result.config.environment.kind, result.config.run.method)
 
 
-def _draw_forces(axes: Sequence[Axes], result: SimResult, label: str = "") -> None:
-    """Displayed vs contact force, penetration and energy of one run, on three axes."""
-    log = result.log
-    n = _n_valid(result)
-    t = log.t_s[:n]
-    m, s = log.master, log.slave
-    ax_f, ax_p, ax_e = axes
-    tag = f" ({label})" if label else ""
-    ax_f.plot(t, np.hypot(*s.f_contact_n[:n].T), "-", color=SLAVE_COLOR, lw=1.4,
-              label=f"contact at the slave{tag}")  # fmt: skip
-    ax_f.plot(t, np.hypot(*m.f_display_n[:n].T), "--", color=MASTER_COLOR, lw=1.2,
-              label=f"displayed at the master{tag}")  # fmt: skip
-    ax_f.plot(t, np.hypot(*s.f_ext_hat_n[:n].T), ":", color="0.3", lw=1.0,
+def _force_figure(
+    title: str,
+    t_m: np.ndarray,
+    t_s: np.ndarray,
+    f_display: np.ndarray,
+    f_contact: np.ndarray,
+    f_hat: np.ndarray,
+    penetration_m: np.ndarray,
+    passivity_m: np.ndarray,
+    passivity_s: np.ndarray,
+) -> Figure:
+    """Displayed vs contact force, penetration and port energies (master and slave times)."""
+    fig = _figure(8.0, 7.0)
+    ax_f, ax_p, ax_e = fig.subplots(3, 1, sharex=True)
+    ax_f.plot(t_s, np.hypot(*f_contact.T), "-", color=SLAVE_COLOR, lw=1.4,
+              label="contact at the slave")  # fmt: skip
+    ax_f.plot(t_m, np.hypot(*f_display.T), "--", color=MASTER_COLOR, lw=1.2,
+              label="displayed at the master")  # fmt: skip
+    ax_f.plot(t_s, np.hypot(*f_hat.T), ":", color="0.3", lw=1.0,
               label="slave's estimate (sent back)")  # fmt: skip
     ax_f.set_ylabel("|force| [N]", fontsize="small")
     ax_f.legend(loc="best", fontsize="x-small")
-    ax_p.plot(t, 1e3 * np.nan_to_num(s.penetration_m[:n]), color=SLAVE_COLOR, lw=1.2)
+    ax_p.plot(t_s, 1e3 * np.nan_to_num(penetration_m), color=SLAVE_COLOR, lw=1.2)
     ax_p.set_ylabel("penetration [mm]", fontsize="small")
-    pm, ps = m.passivity_j[:n], s.passivity_j[:n]
-    if np.isfinite(pm).any() or np.isfinite(ps).any():
-        ax_e.plot(t, pm, color=MASTER_COLOR, lw=1.2, label="master port")
-        ax_e.plot(t, ps, color=SLAVE_COLOR, lw=1.2, label="slave port")
+    if np.isfinite(passivity_m).any() or np.isfinite(passivity_s).any():
+        ax_e.plot(t_m, passivity_m, color=MASTER_COLOR, lw=1.2, label="master port")
+        ax_e.plot(t_s, passivity_s, color=SLAVE_COLOR, lw=1.2, label="slave port")
         ax_e.legend(loc="best", fontsize="x-small")
     else:
         _note(ax_e, "no energy observer (pf, smo-fr)")
     ax_e.set_ylabel("energy [J]", fontsize="small")
-    for ax in axes:
+    ax_e.set_xlabel("time [s]")
+    for ax in (ax_f, ax_p, ax_e):
         ax.grid(True, alpha=0.3)
-
-
-def _force_figure(result: SimResult, title: str) -> Figure:
-    fig = _figure(8.0, 7.0)
-    axes = fig.subplots(3, 1, sharex=True)
-    _draw_forces(axes, result)
-    axes[-1].set_xlabel("time [s]")
-    fig.suptitle(f"Force reflection\n{title}", fontsize="medium")
+    fig.suptitle(title, fontsize="medium")
     return fig
+
+
+def _run_force_figure(result: SimResult, title: str) -> Figure:
+    log = result.log
+    n = _n_valid(result)
+    t = log.t_s[:n]
+    m, s = log.master, log.slave
+    return _force_figure(
+        f"Force reflection\n{title}", t, t, m.f_display_n[:n], s.f_contact_n[:n],
+        s.f_ext_hat_n[:n], s.penetration_m[:n], m.passivity_j[:n], s.passivity_j[:n],
+    )  # fmt: skip
 
 
 def plot_contact_forces(results: Sequence[SimResult], path: Path) -> Path:
@@ -646,37 +654,11 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
     )
     paths.append(_save(fig, out / "playout.png"))
 
-    from common.control.controllers import FORCE_METHODS  # noqa: PLC0415
-
-    if summary.get("environment", "free") != "free" or summary.get("method") in FORCE_METHODS:
-        paths.append(_save(_log_force_figure(m, s, t0, title), out / "force.png"))
+    if shows_force(summary.get("environment", "free"), summary.get("method")):
+        tm, ts = (m[:, 0] - t0) / NS_PER_S, (s[:, 0] - t0) / NS_PER_S
+        fig = _force_figure(
+            f"Force reflection (log)\n{title}", tm, ts, m[:, 9:11], s[:, 5:7], s[:, 7:9],
+            s[:, 9], m[:, 11], s[:, 10],
+        )  # fmt: skip
+        paths.append(_save(fig, out / "force.png"))
     return paths
-
-
-def _log_force_figure(m: np.ndarray, s: np.ndarray, t0: float, title: str) -> Figure:
-    """``force.png`` from logs: displayed vs contact force, penetration, port energies."""
-    fig = _figure(8.0, 7.0)
-    ax_f, ax_p, ax_e = fig.subplots(3, 1, sharex=True)
-    tm, ts = (m[:, 0] - t0) / NS_PER_S, (s[:, 0] - t0) / NS_PER_S
-    ax_f.plot(ts, np.hypot(s[:, 5], s[:, 6]), "-", color=SLAVE_COLOR, lw=1.4,
-              label="contact at the slave")  # fmt: skip
-    ax_f.plot(tm, np.hypot(m[:, 9], m[:, 10]), "--", color=MASTER_COLOR, lw=1.2,
-              label="displayed at the master")  # fmt: skip
-    ax_f.plot(ts, np.hypot(s[:, 7], s[:, 8]), ":", color="0.3", lw=1.0,
-              label="slave's estimate (sent back)")  # fmt: skip
-    ax_f.set_ylabel("|force| [N]", fontsize="small")
-    ax_f.legend(loc="best", fontsize="x-small")
-    ax_p.plot(ts, 1e3 * np.nan_to_num(s[:, 9]), color=SLAVE_COLOR, lw=1.2)
-    ax_p.set_ylabel("penetration [mm]", fontsize="small")
-    if np.isfinite(m[:, 11]).any() or np.isfinite(s[:, 10]).any():
-        ax_e.plot(tm, m[:, 11], color=MASTER_COLOR, lw=1.2, label="master port")
-        ax_e.plot(ts, s[:, 10], color=SLAVE_COLOR, lw=1.2, label="slave port")
-        ax_e.legend(loc="best", fontsize="x-small")
-    else:
-        _note(ax_e, "no energy observer (pf, smo-fr)")
-    ax_e.set_ylabel("energy [J]", fontsize="small")
-    ax_e.set_xlabel("time [s]")
-    for ax in (ax_f, ax_p, ax_e):
-        ax.grid(True, alpha=0.3)
-    fig.suptitle(f"Force reflection (log)\n{title}", fontsize="medium")
-    return fig

@@ -78,6 +78,11 @@ METHODS = ("smo", "smo-dc", "pd", "plike", "cdob", "pf", "wave", "tdpa", "smo-fr
 FORCE_METHODS = ("pf", "wave", "tdpa", "smo-fr")
 
 
+def shows_force(environment: str, method: str | None) -> bool:
+    """Whether a run has forces to report: an object to touch, or a force-reflecting method."""
+    return environment != "free" or method in FORCE_METHODS
+
+
 class Gains(NamedTuple):
     """PD gains per joint."""
 
