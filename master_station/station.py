@@ -20,7 +20,7 @@ the loop.
 Usage::
 
     teleop-master --connect tcp/127.0.0.1:7447 --pair default --method smo --reference five \
-                  --record master.mcap [--robot pantograph] [--delay SPEC] [--config FILE]
+                  [--record master.mcap] [--robot pantograph] [--delay SPEC] [--config FILE]
                   [--set k=v ...] [--duration-s S] [--wait-for-slave-s S]
 """
 
@@ -58,6 +58,7 @@ from plumbing.station import (
     random_epoch,
     station_parser,
 )
+from plumbing.supervise import end_with_parent
 from plumbing.zenoh_io import client_config, wait_for_relay
 
 NAME = "teleop-master"
@@ -82,7 +83,8 @@ def build_parser() -> UserErrorParser:
         "--wait-for-slave-s",
         type=nonneg_float,
         default=0.0,
-        help="give up if no slave appears within this time [s]; 0 = wait forever",
+        help="give up (exit 1) if the relay and the slave are not both there within this "
+        "time [s]; 0 = wait forever (default)",
     )
     return p
 
@@ -179,17 +181,25 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
     state = None
     playout = None
     rc = 0
+    # --wait-for-slave-s counts from here, for the relay and then the slave
+    wait_s = args.wait_for_slave_s
+    t_give_up = time.monotonic() + wait_s
     try:
-        if not station.connect():
-            return 0
+        try:
+            if not station.connect(timeout_s=wait_s):
+                return 0
+        except TimeoutError:
+            station.say(f"error: no relay answered at {args.connect} within {wait_s:g} s")
+            return EXIT_FAILURE
         station.declare(station.session.liveliness().declare_token(f"teleop/{pair}/@live/master"))
+        left_s = max(1e-3, t_give_up - time.monotonic()) if wait_s > 0 else 0.0
         found, live_sub = wait_for_slave(
-            station.session, pair, station.stop, args.wait_for_slave_s, station.say, station.event
+            station.session, pair, station.stop, left_s, station.say, station.event
         )
         station.declare(live_sub)
         if not found:
             if not station.stop.is_set():
-                station.say(f"error: no slave appeared within {args.wait_for_slave_s} s")
+                station.say(f"error: no slave appeared within {wait_s:g} s")
                 rc = EXIT_FAILURE
             return rc
         # The slave's token can be routed before the relay subscribes (see wait_for_relay).
@@ -241,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         Exit status: 0 ok, 1 runtime failure (no slave), 2 bad input, 3 model failure.
     """
+    end_with_parent()  # a supervisor's child (teleop-demo): SIGTERM when it dies
 
     def body() -> int:
         args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)

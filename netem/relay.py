@@ -107,6 +107,7 @@ from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, top
 from common.metrics import json_safe
 from plumbing.cliargs import (
     UserErrorParser,
+    error_text,
     guarded,
     nonneg_float,
     nonneg_int,
@@ -130,6 +131,7 @@ from plumbing.security import (
     is_tls,
     load_identity,
 )
+from plumbing.supervise import end_with_parent
 from plumbing.zenoh_io import DEFAULT_LISTEN, validate_endpoint, zenoh_config
 
 log = logging.getLogger("teleop-netem")
@@ -791,7 +793,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=nonneg_int,
         default=DEFAULT_MAX_PAYLOAD_BYTES,
         help="payloads larger than this are not forwarded (counted as oversize); 0 = no "
-        "limit (default %(default)s; the largest teleop message is 252 bytes)",
+        "limit (default %(default)s; the largest teleop message is 260 bytes)",
     )
     p.add_argument(
         "--record-queue",
@@ -951,7 +953,10 @@ def _serve(
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        print(f"{PROG}: error: cannot open zenoh router on {listen}: {exc}", file=sys.stderr)
+        print(
+            f"{PROG}: error: cannot open zenoh router on {listen}: {error_text(exc)}",
+            file=sys.stderr,
+        )
         return None
     relay = None
     try:
@@ -1050,7 +1055,10 @@ def _set(args: argparse.Namespace) -> int:
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
-        print(f"{PROG}: error: cannot connect to relay at {connect}: {exc}", file=sys.stderr)
+        print(
+            f"{PROG}: error: cannot connect to relay at {connect}: {error_text(exc)}",
+            file=sys.stderr,
+        )
         return 1
     try:
         for request in requests:
@@ -1105,6 +1113,7 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         Exit status: 0 ok, 1 runtime failure, 2 bad input.
     """
+    end_with_parent()  # a supervisor's child (teleop-demo): SIGTERM when it dies
     argv = list(sys.argv[1:] if argv is None else argv)
 
     def body() -> int:

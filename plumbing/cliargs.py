@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from collections.abc import Callable
 from typing import NoReturn
@@ -75,6 +76,26 @@ EXIT_USAGE = 2  # bad input: flags, configuration, profiles, files
 EXIT_MODEL = 3  # the simulated model failed (a singular pantograph pose)
 EXIT_INTERRUPTED = 130
 
+# Where a Rust library raised (zenoh's errors carry them): " at /root/.cargo/.../x.rs:61."
+# or "(src/x.rs:61:5)". Users need the message, not the transport's source tree.
+_RUST_SOURCE = re.compile(r"\s*(?:\bat\s+\S+\.rs(?::\d+)*(?![\w/-])|\(\S+\.rs(?::\d+)*\))\.?")
+
+
+def error_text(exc: BaseException | str) -> str:
+    """The one line a user sees for ``exc``: no source locations, whitespace collapsed.
+
+    Args:
+        exc: The error (or its message).
+
+    Returns:
+        Its message without Rust source paths (``at /root/.cargo/...rs:338``,
+        ``(src/lib.rs:12)``) on one line; the exception's type name if it has no message.
+    """
+    text = " ".join(_RUST_SOURCE.sub("", str(exc)).split())
+    if not text and isinstance(exc, BaseException):
+        text = type(exc).__name__
+    return text
+
 
 def guarded(
     prog: str, body: Callable[[], int], failures: tuple[type[BaseException], ...] = (OSError,)
@@ -83,19 +104,19 @@ def guarded(
 
     Bad input (:class:`UserError`) is 2, a model failure (:class:`ModelError`) 3, an
     interrupt 130, the ``failures`` (I/O errors by default) 1. Anything else is a bug and
-    keeps its traceback.
+    keeps its traceback. Messages go through :func:`error_text`.
     """
     try:
         return body()
     except UserError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {error_text(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except ModelError as exc:
-        print(f"{prog}: model failure: {exc}", file=sys.stderr)
+        print(f"{prog}: model failure: {error_text(exc)}", file=sys.stderr)
         return EXIT_MODEL
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except failures as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {error_text(exc)}", file=sys.stderr)
         return EXIT_FAILURE

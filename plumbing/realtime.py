@@ -179,7 +179,7 @@ class DeadlineLoop:
 
     def summary(self) -> dict[str, Any]:
         """Period error figures: ``periods``, ``p50/p99/max_abs_error_s``, ``within_fraction``."""
-        m = min(self.n - 1, self._capacity)
+        m = max(0, min(self.n - 1, self._capacity))  # n is 0 before start()
         err = np.frombuffer(self._errors, dtype=np.int64, count=m)
         late = np.frombuffer(self._late, dtype=np.int64, count=m)
         if m == 0:

@@ -131,7 +131,10 @@ def client_config(endpoint: str, path: str | None = None) -> zenoh.Config:
 
 
 def open_session(
-    conf: zenoh.Config, stop: threading.Event, on_wait: Callable[[], None]
+    conf: zenoh.Config,
+    stop: threading.Event,
+    on_wait: Callable[[], None],
+    timeout_s: float = 0.0,
 ) -> zenoh.Session | None:
     """Open the zenoh session in a helper thread, so a signal can still stop the wait.
 
@@ -139,15 +142,24 @@ def open_session(
         conf: Client configuration (blocks until the relay answers).
         stop: Set by the signal handler.
         on_wait: Called once if the relay did not answer within 0.5 s.
+        timeout_s: Give up after this long [s] (zenoh's ``connect/timeout_ms``, so its
+            retries stop too); 0 = the configuration's own timeout (a station's: none).
 
     Returns:
         The session, or None if ``stop`` was set first.
+
+    Raises:
+        TimeoutError: No relay answered within ``timeout_s``.
+        zenoh.ZError: Zenoh could not open the session for another reason.
     """
     endpoints = json.loads(conf.get_json("connect/endpoints"))
     if not all(is_tls(e) for e in endpoints):
         print(f"warning: {INSECURE_WARNING} ({', '.join(endpoints)})", file=sys.stderr, flush=True)
+    if timeout_s > 0:
+        conf.insert_json5("connect/timeout_ms", str(max(1, round(timeout_s * 1000))))
     box: dict[str, Any] = {}
     done = threading.Event()
+    t_start = time.monotonic()
 
     def run() -> None:
         try:
@@ -163,6 +175,9 @@ def open_session(
             if stop.is_set():
                 return None
     if "error" in box:
+        if timeout_s > 0 and time.monotonic() - t_start >= timeout_s:
+            where = ", ".join(endpoints)
+            raise TimeoutError(f"no relay answered at {where} within {timeout_s:g} s") from None
         raise box["error"]
     return box["session"]
 

@@ -16,7 +16,7 @@ recorder, to check the log against.
 Usage::
 
     teleop-slave --connect tcp/127.0.0.1:7447 --pair default --robot pantograph \
-                 --record slave.mcap [--config FILE] [--set k=v ...] [--rate-hz 1000]
+                 [--record slave.mcap] [--config FILE] [--set k=v ...] [--rate-hz 1000]
                  [--duration-s 0] [--device MODULE:CALLABLE]
 """
 
@@ -44,6 +44,7 @@ from plumbing.station import (
     random_epoch,
     station_parser,
 )
+from plumbing.supervise import end_with_parent
 from plumbing.zenoh_io import client_config, wait_for_relay
 
 NAME = "teleop-slave"
@@ -158,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         Exit status: 0 ok, 1 runtime failure, 2 bad input, 3 model failure.
     """
+    end_with_parent()  # a supervisor's child (teleop-demo): SIGTERM when it dies
 
     def body() -> int:
         args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)

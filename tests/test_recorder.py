@@ -310,9 +310,19 @@ def test_threaded_recorder_reports_disk_full(tmp_path):
     rec.close()  # second close is quiet
 
 
+def wait_in_main_thread(done, deadline_s=10.0):
+    """Until ``done()`` or the deadline; short waits, so a pending Python signal handler
+    runs between them (it runs in the main thread, at a call boundary)."""
+    t_end = time.monotonic() + deadline_s
+    while not done() and time.monotonic() < t_end:
+        threading.Event().wait(0.01)
+    return done()
+
+
 def interrupt_self():
+    """SIGINT to this process: its handler raises KeyboardInterrupt in the wait."""
     os.kill(os.getpid(), signal.SIGINT)
-    time.sleep(0.5)
+    wait_in_main_thread(lambda: False)
 
 
 def test_install_shutdown_signals_in_process():
@@ -320,7 +330,7 @@ def test_install_shutdown_signals_in_process():
     restore = install_shutdown_signals(lambda: calls.append(1))
     try:
         os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0.01)
+        assert wait_in_main_thread(lambda: calls)
         assert calls == [1]
         with pytest.raises(KeyboardInterrupt):
             interrupt_self()

@@ -224,7 +224,6 @@ def test_watchdog_hold_after_master_kill_and_restart(tmp_path):
         (slave_main, ["--record", "x.mcap", "--set", "pd.nope=1"], "unknown setting"),
         (slave_main, ["--record", "x.mcap", "--pair", "a/b"], "pair"),
         (slave_main, ["--record", "x.mcap", "--rate-hz", "-5"], "rate"),
-        (slave_main, [], "--record"),
         (master_main, ["--record", "x.mcap", "--method", "magic"], "invalid choice"),
         (master_main, ["--record", "x.mcap", "--delay", "gaussian:oops"], "gaussian"),
         (master_main, ["--record", "x.mcap", "--connect", "tcp/1.2.3.4:99999"], "port"),

@@ -4,7 +4,14 @@ Starts ``teleop-netem``, ``teleop-slave`` and ``teleop-master`` (each in its own
 waits for the master to finish its reference, stops the relay and the slave with SIGINT
 (SIGKILL after a timeout), reads the three MCAP logs and writes ``DIR/summary.json``: what
 ``teleop-replay report`` computes from them (the ``teleop-sim`` metrics, realized delays,
-relay and loop timing) plus the message accounting per hop, and the report's figures.
+relay and loop timing) plus the message accounting per hop, and the report's figures. Each
+phase is announced on stderr as it starts.
+
+The three processes end with the demo, whatever ends it: SIGINT or SIGTERM of the demo
+stops them as at a normal end (master, slave, relay; logs finalized), a second signal kills
+them at once, and if the demo is killed outright the kernel tells each of them, and each
+shuts down as on SIGTERM (:mod:`plumbing.supervise`). A relay or slave that exits early
+ends the demo at once with its last error line.
 
 ``--change AT_S=SPEC`` (repeatable) changes the relay's profile ``AT_S`` seconds after the
 master started its reference, with ``teleop-netem set`` exactly as a user would from
@@ -34,6 +41,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -47,12 +55,20 @@ from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_floa
 from plumbing.files import load_config, load_profiles
 from plumbing.live import LiveMerge, add_live_argument, start_live
 from plumbing.logread import decode_record, iter_records
+from plumbing.realtime import install_shutdown_signals
+from plumbing.supervise import child_env
 from plumbing.zenoh_io import DEFAULT_LISTEN, validate_endpoint
 from tools.cli import format_summary
 
 NAME = "teleop-demo"
 STOP_TIMEOUT_S = 10.0
+# How long the master may wait for the relay and the slave (its --wait-for-slave-s). [s]
+WAIT_FOR_SLAVE_S = 30.0
+# How often the demo looks at its processes while they run. [s]
+POLL_S = 0.02
 LIVE_URL = re.compile(r"live view on (ws://\S+)")
+RUNNING = "slave present; running "
+PROGRAMS = {"relay": "teleop-netem", "slave": "teleop-slave", "master": "teleop-master"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,20 +124,60 @@ def profile_change(text: str) -> tuple[float, str]:
     return at_s, spec
 
 
+def say(text: str) -> None:
+    """One progress line on stderr."""
+    print(f"{NAME}: {text}", file=sys.stderr, flush=True)
+
+
+def _last_line(path: Path) -> str:
+    """The last error line of a process's stderr (else its last line), or ''."""
+    lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ": error: " in ln or "Error" in ln]
+    return (errors or lines or [""])[-1]
+
+
+def _early_exit(procs: Mapping[str, subprocess.Popen], out: Path) -> str | None:
+    """Why the run cannot go on: the relay or the slave exited before the master; else None."""
+    for name in ("relay", "slave"):
+        rc = procs[name].poll()
+        if rc is not None:
+            last = _last_line(out / f"{name}.stderr")
+            return f"{PROGRAMS[name]} exited with {rc} before the master finished" + (
+                f": {last}" if last else ""
+            )
+    return None
+
+
+def _wait_running(
+    procs: Mapping[str, subprocess.Popen], out: Path, t_end: float
+) -> tuple[float | None, str]:
+    """Wait until the master runs its reference (its stderr says so) or the run fails.
+
+    Returns:
+        (the monotonic time it started [s], what it runs), or (None, why not).
+    """
+    master_err = out / "master.stderr"
+    while time.monotonic() < t_end:
+        if procs["master"].poll() is not None:
+            return None, f"teleop-master exited with {procs['master'].returncode}: " + _last_line(
+                master_err
+            )
+        for line in master_err.read_text(errors="replace").splitlines():
+            if RUNNING in line:
+                return time.monotonic(), line.split(RUNNING, 1)[1]
+        why = _early_exit(procs, out)
+        if why:
+            return None, why
+        time.sleep(POLL_S)
+    return None, "the master did not start its run in time"
+
+
 def _apply_changes(
-    changes: list[tuple[float, str]], args: argparse.Namespace, out: Path, master_err: Path,
+    changes: list[tuple[float, str]], args: argparse.Namespace, out: Path, t_run: float,
     master: subprocess.Popen,
 ) -> list[dict[str, Any]]:  # fmt: skip
     """Run ``teleop-netem set`` at each change's time after the master started its run."""
     done: list[dict[str, Any]] = []
-    t_run = None
-    while t_run is None and master.poll() is None:
-        if "slave present; running" in master_err.read_text(errors="replace"):
-            t_run = time.monotonic()
-        else:
-            time.sleep(0.01)
-    if t_run is None:
-        return done
     for at_s, spec in sorted(changes):
         while time.monotonic() < t_run + at_s and master.poll() is None:
             time.sleep(0.005)
@@ -130,7 +186,7 @@ def _apply_changes(
         t = time.monotonic() - t_run
         cmd = [sys.executable, "-m", "netem.relay", "set", "--connect", args.listen,
                "--pair", args.pair, "--delay", spec]  # fmt: skip
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=30, env=child_env())
         done.append(
             {"at_s": t, "spec": spec, "rc": r.returncode, "reply": (r.stdout + r.stderr).strip()}
         )
@@ -155,9 +211,35 @@ def _follow_live(merge: LiveMerge, out: Path, procs: dict[str, subprocess.Popen]
 
 
 def _start(cmd: list[str], out: Path, name: str) -> subprocess.Popen:
-    f_out = open(out / f"{name}.stdout", "w")  # noqa: SIM115 (closed with the process)
-    f_err = open(out / f"{name}.stderr", "w")  # noqa: SIM115
-    return subprocess.Popen(cmd, stdout=f_out, stderr=f_err, start_new_session=True)
+    """Start one process in its own session, its output in ``out``; it ends with the demo."""
+    with (out / f"{name}.stdout").open("w") as f_out, (out / f"{name}.stderr").open("w") as f_err:
+        return subprocess.Popen(
+            cmd, stdout=f_out, stderr=f_err, start_new_session=True, env=child_env()
+        )
+
+
+def kill_process(proc: subprocess.Popen) -> int:
+    """SIGKILL the process group and reap it; returns the exit status."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    return proc.returncode
+
+
+def stop_all(procs: Mapping[str, subprocess.Popen]) -> None:
+    """Stop the processes in the order of a normal end (master, slave, relay).
+
+    A signal meanwhile (a second Ctrl-C) kills whatever is left at once, then goes on.
+    """
+    try:
+        for name in ("master", "slave", "relay"):
+            if name in procs:
+                stop_process(procs[name])
+    except KeyboardInterrupt:
+        for proc in procs.values():
+            kill_process(proc)
+        raise
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float = STOP_TIMEOUT_S) -> int:
@@ -270,7 +352,19 @@ def summarize(out: Path, pair: str, wall_s: float) -> tuple[dict[str, Any], Any]
 
 
 def run(args: argparse.Namespace) -> int:
-    """Start the three processes, wait for the master, stop the others, summarize."""
+    """Start the three processes, wait for the master, stop the others, summarize.
+
+    SIGTERM takes SIGINT's path meanwhile (``KeyboardInterrupt``: the processes stop in
+    order, then the demo exits 130).
+    """
+    restore = install_shutdown_signals()
+    try:
+        return _run(args)
+    finally:
+        restore()
+
+
+def _run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
@@ -313,7 +407,7 @@ def run(args: argparse.Namespace) -> int:
         "--delay",
         args.delay,
         "--wait-for-slave-s",
-        "30",
+        f"{WAIT_FOR_SLAVE_S:g}",
     ]
     if args.duration_s is not None:
         master_cmd += ["--duration-s", str(args.duration_s)]
@@ -324,35 +418,44 @@ def run(args: argparse.Namespace) -> int:
             cmd += ["--live", "127.0.0.1:0"]
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
-    rc = 0
+    changes: list[dict[str, Any]] = []
     try:
+        say(f"starting relay on {args.listen} ({args.delay}); logs in {out}")
         procs["relay"] = _start(relay_cmd, out, "relay")
+        say(f"starting slave ({args.robot}, pair {args.pair})")
         procs["slave"] = _start(slave_cmd, out, "slave")
+        say(f"starting master ({args.method}, {args.reference})")
         procs["master"] = _start(master_cmd, out, "master")
         if merge is not None:
             _follow_live(merge, out, procs)
-        changes = _apply_changes(args.change, args, out, out / "master.stderr", procs["master"])
-        try:
-            rc_master = procs["master"].wait(
-                timeout=max(0.0, args.timeout_s - (time.monotonic() - t0))
-            )
-        except subprocess.TimeoutExpired:
-            print(f"{NAME}: error: master did not finish in {args.timeout_s} s", file=sys.stderr)
-            rc_master = stop_process(procs["master"])
-            rc = EXIT_FAILURE
+        t_run, what = _wait_running(procs, out, t0 + args.timeout_s)
+        if t_run is None:
+            print(f"{NAME}: error: {what}", file=sys.stderr)
+            return EXIT_FAILURE
+        say(f"running {what}")
+        changes = _apply_changes(args.change, args, out, t_run, procs["master"])
+        rc_master = None
+        while rc_master is None:
+            rc_master = procs["master"].poll()
+            why = None if rc_master is not None else _early_exit(procs, out)
+            if why is None and rc_master is None and time.monotonic() - t0 > args.timeout_s:
+                why = f"master did not finish in {args.timeout_s:g} s"
+            if why:
+                print(f"{NAME}: error: {why}", file=sys.stderr)
+                return EXIT_FAILURE
+            time.sleep(POLL_S)
         wall_s = time.monotonic() - t0
         if rc_master != 0:
-            print(f"{NAME}: error: teleop-master exited with {rc_master}", file=sys.stderr)
-            rc = EXIT_FAILURE
+            last = _last_line(out / "master.stderr")
+            print(f"{NAME}: error: teleop-master exited with {rc_master}: {last}", file=sys.stderr)
+            return EXIT_FAILURE
+        say(f"master done after {wall_s:.1f} s; stopping slave and relay")
     finally:
-        for name in ("master", "slave", "relay"):
-            if name in procs:
-                stop_process(procs[name])
+        stop_all(procs)
         if merge is not None:
             merge.close()
             live.close()
-    if rc:
-        return rc
+    say("writing report (summary.json, plots)")
     from tools.plots import plot_log  # noqa: PLC0415
 
     summary, acc = summarize(out, args.pair, wall_s)
