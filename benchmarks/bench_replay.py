@@ -62,7 +62,7 @@ def write_log(path: Path, messages: int) -> float:
             w(ch["fs"], t, fb)
             c = Command(t, 1, i, q, q, q, q, q, 0, q, q, 0.0).encode()
             w(ch["cs"], t, c)
-            state = MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1, 0, q, 0.0)
+            state = MasterState(t, i, q, q, q, q, q, q, q, q, q, q, q, 0, -1, -1, 0, q, 0.0, 0)
             w(ch["ms"], t, state.encode())
             cmds[i % ring] = c
             fbs[i % ring] = fb

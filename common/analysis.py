@@ -47,7 +47,7 @@ from common.channel.models import (
     draw_detailed,
 )
 from common.channel.spec import profile_from_dict
-from common.metrics import delay_stats, is_stable, tracking_metrics
+from common.metrics import GAP_SUMMARY_KEYS, delay_stats, is_stable, tracking_metrics
 from common.units import NS_PER_S
 
 #: Histogram bin width of realized delays [ns] (percentile resolution).
@@ -88,6 +88,10 @@ class TrackingCollector:
         self._s_stamp = array("q")
         self._s_vals = array("d")  # q(2) x(2) tau(2) per row
         self._s_cmd = array("d")
+        # the playouts' holds (PlayoutState.gap_ns) by stamp: the slave's of commands, the
+        # master's of feedback
+        self._gap: dict[str, dict[int, int]] = {"m2s": {}, "s2m": {}}
+        self.gap_threshold_ns = 20_000_000
         self._stream: _StreamedTracking | None = None
         self._ring = ring
 
@@ -125,6 +129,11 @@ class TrackingCollector:
         if len(self._s_stamp) > self.exact_limit:
             self._switch()
 
+    def playout(self, direction: str, stamp_ns: int, gap_ns: int) -> None:
+        """One ``PlayoutState`` row: the hold of that direction's playout (exact mode)."""
+        if self._stream is None:
+            self._gap[direction][stamp_ns] = gap_ns
+
     def _switch(self) -> None:
         st = _StreamedTracking(self.dt_s, self._ring)
         mv = np.frombuffer(self._m_vals, dtype=np.float64).reshape(-1, 6)
@@ -144,6 +153,7 @@ class TrackingCollector:
         self._s_stamp = array("q")
         self._s_vals = array("d")
         self._s_cmd = array("d")
+        self._gap = {"m2s": {}, "s2m": {}}
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The exact-mode arrays ``q_m, x_m, p_est`` (by seq) and windowed slave arrays.
@@ -167,7 +177,16 @@ class TrackingCollector:
             win = (s_stamp >= t_first) & (s_stamp <= t_last)
         else:
             win = np.zeros(len(s_stamp), dtype=bool)
+        gm = self._gap["m2s"]
+        gs = self._gap["s2m"]
+        have_gaps = bool(gm) and bool(gs)
         return {
+            "gap_m2s_ns": np.array([gm.get(int(t), 0) for t in s_stamp[win]], dtype=np.int64)
+            if have_gaps
+            else None,
+            "gap_s2m_ns": np.array([gs.get(int(t), 0) for t in np.sort(stamps)], dtype=np.int64)
+            if have_gaps
+            else None,
             "q_m": m[:, 0:2],
             "x_m": m[:, 2:4],
             "p_est": m[:, 4:6],
@@ -196,6 +215,9 @@ class TrackingCollector:
             tau_s=a["tau_s"],
             cmd_pos=a["cmd_pos"],
             finished=finished,
+            gap_m2s_ns=a["gap_m2s_ns"],
+            gap_s2m_ns=a["gap_s2m_ns"],
+            gap_threshold_ns=self.gap_threshold_ns,
         )
         out["metrics_mode"] = "exact"
         return out
@@ -250,6 +272,9 @@ class _StreamedTracking:
         self.last_aligned = math.nan
         self.started = False  # a slave row with a command was seen
         self.holds = 0  # rows without a command after that
+        self.pos_max = -1.0  # highest command position so far
+        self.pos_last = -1.0  # the position of the last row whose playout moved
+        self.pos_since = 0  # rows since then
         self._buf: list[list[Any]] = [[], [], [], [], []]
 
     def master(self, seq: int, stamp_ns: int, vals: tuple[float, ...]) -> None:
@@ -271,7 +296,18 @@ class _StreamedTracking:
             self._drain(final=False)
 
     def slave(self, stamp_ns: int, vals: tuple[float, ...], cmd_pos: float) -> None:
-        self.pending.append((stamp_ns, vals, cmd_pos))
+        # common.metrics.aligned_positions, row by row: while the playout holds, the
+        # position the missing commands would have had
+        if cmd_pos > self.pos_max:
+            self.pos_max = self.pos_last = cmd_pos
+            self.pos_since = 0
+            j = cmd_pos
+        elif self.pos_last >= 0.0:
+            self.pos_since += 1
+            j = self.pos_last + self.pos_since
+        else:
+            j = -1.0
+        self.pending.append((stamp_ns, vals, j, cmd_pos < 0.0))
         self._drain(final=False)
 
     def _row(self, seq: int) -> tuple[float, ...] | None:
@@ -286,7 +322,7 @@ class _StreamedTracking:
                 self.pending.clear()
             return
         while self.pending:
-            stamp, vals, j = self.pending[0]
+            stamp, vals, j, no_command = self.pending[0]
             if stamp < self.t_first:
                 self.pending.popleft()
                 continue
@@ -298,7 +334,7 @@ class _StreamedTracking:
             if not final and (i > self.max_seq or math.ceil(j) > self.max_seq):
                 return  # wait for the master rows this slave row needs
             self.pending.popleft()
-            self._process(i, vals, j)
+            self._process(i, vals, j, no_command)
 
     _NAN6 = (math.nan,) * 6
 
@@ -319,7 +355,7 @@ class _StreamedTracking:
             return self._NAN6
         return tuple(a + g * (b - a) for a, b in zip(m, n, strict=True))
 
-    def _process(self, i: int, vals: tuple[float, ...], j: float) -> None:
+    def _process(self, i: int, vals: tuple[float, ...], j: float, no_command: bool) -> None:
         self.M += 1
         q0, q1, x0, x1, t0, t1 = vals
         if self.slave_finite and not (math.isfinite(q0) and math.isfinite(q1)):
@@ -327,13 +363,14 @@ class _StreamedTracking:
         b = self._buf
         b[4] += (t0, t1)
         if j >= 0:
-            self.started = True
             m = self._at(j)
             if m is not None:
                 b[0] += (m[0] - q0, m[1] - q1)
                 b[2].append(math.hypot(m[2] - x0, m[3] - x1))
                 b[3] += (m[4] - q0, m[5] - q1)
                 self.last_aligned = max(abs(m[0] - q0), abs(m[1] - q1))
+        if not no_command:
+            self.started = True
         elif self.started:
             self.holds += 1
         if i <= self.max_seq:
@@ -377,6 +414,8 @@ class _StreamedTracking:
             "stable": is_stable(finished, finite, aligned_max, final_aligned),
             "sim_duration_s": self.M * self.dt_s,
             "unaligned_rows": self.unaligned,
+            # the gaps need the whole run's rows (exact mode)
+            **dict.fromkeys(GAP_SUMMARY_KEYS),
         }
 
 

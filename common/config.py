@@ -400,10 +400,16 @@ class ReceiverConfig:
 class SlaveSafetyConfig:
     """Slave station safety (networked stations)."""
 
-    # No new command for this long: hold position with damping. Until then the slave
-    # coasts on the last command (its references and gains, no feed-forward torque); make
-    # it longer than the delay steps the link may take. [s]
+    # No new command for this long: hold position with damping (the last resort; a gap of
+    # the command playout already stopped the slave, see gap_reach_m). [s]
     watchdog_s: float = 1.0
+    # A gap of the command playout (a hold of at least receiver.reanchor_gap_s) makes the
+    # slave stop: a critically damped brake (hold_omega_n_rad_s, DOB on) to a point whose
+    # handle distance from where the gap was detected is at most this. [m]
+    gap_reach_m: float = 0.003
+    # After a gap or a hold, the slave blends from its stop law to the command stream's
+    # law over this long (no jump in torque or reference). [s]
+    reengage_s: float = 0.2
     # The hold stops the joints where they would coast to on the nominal model, at most
     # this far from where they are. [rad]
     max_hold_reach_rad: float = 0.2
@@ -418,6 +424,8 @@ class SlaveSafetyConfig:
     def __post_init__(self) -> None:
         for name in (
             "watchdog_s",
+            "gap_reach_m",
+            "reengage_s",
             "max_hold_reach_rad",
             "max_command_age_s",
             "hold_omega_n_rad_s",

@@ -54,12 +54,17 @@ __all__ = [
     "CDR_LE_HEADER",
     "COMMAND_FLAG_SLAVE_DOB",
     "COMMAND_FLAG_SLAVE_RFOB",
+    "COMMAND_FLAG_STATE_REF",
     "COMMAND_FLAG_TDPA",
     "COMMAND_FLAG_WAVE",
     "DIRECTION_M2S",
     "DIRECTION_S2M",
+    "FEEDBACK_FLAG_GAP_STOP",
+    "FEEDBACK_FLAG_REENGAGING",
     "FEEDBACK_FLAG_TORQUE_LIMITED",
     "FEEDBACK_FLAG_WATCHDOG_HOLD",
+    "MASTER_FLAG_COMMAND_GAP",
+    "MASTER_FLAG_FEEDBACK_GAP",
     "MESSAGE_ENCODING",
     "MESSAGE_TYPES",
     "NO_SEQ",
@@ -120,10 +125,22 @@ COMMAND_FLAG_SLAVE_RFOB = 1 << 1
 COMMAND_FLAG_WAVE = 1 << 2
 #: ``Command.flags`` bit 3: the slave runs the TDPA port (passivity observer and controller).
 COMMAND_FLAG_TDPA = 1 << 3
+#: ``Command.flags`` bit 4: ``q_ref_rad``, ``dq_ref_rad_s`` are the method's estimate of the
+#: slave's state when the command applies (its gains are 0): the slave tracks it only while
+#: it re-engages after a gap.
+COMMAND_FLAG_STATE_REF = 1 << 4
 #: ``Feedback.flags`` bit 0: the slave's watchdog holds (commands too old).
 FEEDBACK_FLAG_WATCHDOG_HOLD = 1 << 0
 #: ``Feedback.flags`` bit 1: the applied torque was clipped to the limit.
 FEEDBACK_FLAG_TORQUE_LIMITED = 1 << 1
+#: ``Feedback.flags`` bit 2: the command playout is in a gap; the slave's stop law runs.
+FEEDBACK_FLAG_GAP_STOP = 1 << 2
+#: ``Feedback.flags`` bit 3: the slave is blending from its stop law back to the commands.
+FEEDBACK_FLAG_REENGAGING = 1 << 3
+#: ``MasterState.flags`` bit 0: the feedback playout is in a gap (no new slave state).
+MASTER_FLAG_FEEDBACK_GAP = 1 << 0
+#: ``MasterState.flags`` bit 1: the slave reports a command gap (its stop law runs).
+MASTER_FLAG_COMMAND_GAP = 1 << 1
 #: ``RelayRecord.direction`` values.
 DIRECTION_M2S = 0
 DIRECTION_S2M = 1
@@ -313,7 +330,7 @@ class Command(Message):
     kp_nm_per_rad: Vec2
     # Velocity gain [N·m·s/rad].
     kd_nms_per_rad: Vec2
-    # Bit 0: COMMAND_FLAG_SLAVE_DOB, 1: _SLAVE_RFOB, 2: _WAVE, 3: _TDPA.
+    # Bit 0: COMMAND_FLAG_SLAVE_DOB, 1: _SLAVE_RFOB, 2: _WAVE, 3: _TDPA, 4: _STATE_REF.
     flags: UInt64
     # Wave variable u_m of the wave method [sqrt(N·m·rad/s)], and its impedance b per
     # joint [N·m·s/rad] (0 otherwise).
@@ -350,7 +367,8 @@ class Feedback(Message):
     tau_nm: Vec2
     # Slave DOB estimate: dynamics beyond the nominal model, contact included [N·m].
     tau_dis_hat_nm: Vec2
-    # Bit 0: FEEDBACK_FLAG_WATCHDOG_HOLD, bit 1: FEEDBACK_FLAG_TORQUE_LIMITED.
+    # Bit 0: FEEDBACK_FLAG_WATCHDOG_HOLD, bit 1: FEEDBACK_FLAG_TORQUE_LIMITED, bit 2:
+    # FEEDBACK_FLAG_GAP_STOP, bit 3: FEEDBACK_FLAG_REENGAGING.
     flags: UInt64
     # Handle position [m].
     x_m: Vec2
@@ -402,6 +420,8 @@ class MasterState(Message):
     f_display_n: Vec2
     # Passivity observer (TDPA) or energy into the channel so far (wave) [J]; NaN otherwise.
     passivity_j: Float64
+    # Bit 0: MASTER_FLAG_FEEDBACK_GAP, bit 1: MASTER_FLAG_COMMAND_GAP (the operator's cue).
+    flags: UInt64
 
 
 @cython.dataclasses.dataclass(frozen=True)
@@ -484,6 +504,9 @@ class PlayoutState(Message):
     added_ns_sum: Float64
     # Messages in the buffer now, waiting for their release (the buffer level).
     buffered: UInt64
+    # Gaps so far (holds of at least receiver.reanchor_gap_s) and the longest [ns].
+    gaps: UInt64
+    gap_max_ns: Int64
 
 
 @cython.dataclasses.dataclass(frozen=True)

@@ -5,9 +5,9 @@ Definitions (both joints pooled; RMS = sqrt(mean of squares)):
 * ``delay_aligned_rms_rad`` / ``delay_aligned_max_rad``: ``q_m[j] - q_s(t)`` where ``j`` is
   the playout position of the command the slave applied at ``t`` (the master's positions
   blended linearly at a fractional ``j``), so the master is shifted by the actual forward
-  delay of that command, playout and reordering included. Periods in which the slave's
-  watchdog held position (no command applied) have no ``j`` and are left out; their total
-  is ``hold_s``.
+  delay of that command, playout and reordering included. While the command playout
+  holds (a gap, or the watchdog's hold), ``j`` is the position the missing commands would
+  have had (:func:`aligned_positions`): those periods count.
 * ``raw_rms_rad``: ``q_m(t) - q_s(t)`` at equal times.
 * ``final_error_rad``: max over joints of ``|q_m(end) - q_s(end)|``, the master holding still.
 * ``final_aligned_error_rad``: max over joints of the delay-aligned error of the last period
@@ -48,9 +48,24 @@ SUMMARY_KEYS = (
     "effort_rms_nm",
     "hold_s",
     "stable",
+    "excursion_max_m",
+    "recovery_s",
     "sim_duration_s",
     "wall_s",
 )
+# What the gaps did (gap_metrics).
+GAP_SUMMARY_KEYS = (
+    "gaps",
+    "gap_max_s",
+    "excursion_max_m",
+    "gap_travel_max_m",
+    "recovery_s",
+    "post_gap_rise_rad",
+)
+# recovery_s: the error must be back under max(this, 1.5 x its median before the gap) ... [rad]
+RECOVERY_FLOOR_RAD = 1e-3
+# ... and stay there this long. [s]
+RECOVERY_HOLD_S = 0.2
 # The contact keys printed after them when a run has them (an object, a force method).
 FORCE_SUMMARY_KEYS = (
     "force_error_rms_n",
@@ -91,6 +106,28 @@ def at_position(values: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return np.where(g > 0.0, a + g * (values[nxt] - a), a)
 
 
+def aligned_positions(cmd_pos: np.ndarray) -> np.ndarray:
+    """The command position each slave period is compared at (-1 before the first).
+
+    While the command playout advances, the applied position. While it holds (a gap: no
+    new command to play, or the watchdog's hold), the position the missing commands would
+    have had: the last one played plus the periods since, so that the slave's falling
+    behind during a gap counts in the tracking metrics instead of being left out.
+    """
+    n = len(cmd_pos)
+    out = np.full(n, -1.0)
+    if n == 0:
+        return out
+    prev_max = np.maximum.accumulate(np.concatenate([[-1.0], cmd_pos[:-1]]))
+    moved = cmd_pos > prev_max  # a new position (positions never go back within a run)
+    idx = np.arange(n)
+    last = np.maximum.accumulate(np.where(moved, idx, -1))
+    started = last >= 0
+    base = np.where(started, cmd_pos[np.maximum(last, 0)], -1.0)
+    out[started] = base[started] + (idx - last)[started]
+    return out
+
+
 def tracking_metrics(
     *,
     dt_s: float,
@@ -102,6 +139,9 @@ def tracking_metrics(
     tau_s: np.ndarray,
     cmd_pos: np.ndarray,
     finished: bool = True,
+    gap_m2s_ns: np.ndarray | None = None,
+    gap_s2m_ns: np.ndarray | None = None,
+    gap_threshold_ns: int = 20_000_000,
 ) -> dict[str, Any]:
     """Summary metrics.
 
@@ -116,13 +156,18 @@ def tracking_metrics(
         cmd_pos: playout position of the command applied at each slave period (-1: none),
             (M,).
         finished: False if the run stopped early (divergence).
+        gap_m2s_ns: the slave's command playout hold by slave period (``PlayoutState``
+            ``gap_ns``), (M,); None: the gap keys are null. [ns]
+        gap_s2m_ns: the master's feedback playout hold by master period. [ns]
+        gap_threshold_ns: a hold at least this long is a gap (``receiver.reanchor_gap_s``).
 
     Returns:
         A dict with :data:`SUMMARY_KEYS` but ``wall_s`` (the caller adds it).
     """
     n_common = min(len(q_m), len(q_s))
-    valid = (cmd_pos >= 0) & (cmd_pos <= len(q_m) - 1)
-    pos = cmd_pos[valid]
+    aligned = aligned_positions(cmd_pos)
+    valid = (aligned >= 0) & (aligned <= len(q_m) - 1)
+    pos = aligned[valid]
     e_aligned = at_position(q_m, pos) - q_s[valid]
     e_raw = q_m[:n_common] - q_s[:n_common]
     path = np.hypot(*(at_position(x_m, pos) - x_s[valid]).T) if pos.size else np.array([])
@@ -133,6 +178,13 @@ def tracking_metrics(
     final = float(np.max(np.abs(q_m[n_common - 1] - q_s[n_common - 1]))) if n_common else math.nan
     started = np.flatnonzero(cmd_pos >= 0)
     hold = int(np.sum(cmd_pos[started[0] :] < 0)) if started.size else 0
+    err = np.full(len(q_s), np.nan)
+    if e_aligned.size:
+        err[valid] = np.max(np.abs(e_aligned), axis=1)
+    gaps = gap_metrics(
+        dt_s, err, x_s, gap_m2s_ns, gap_s2m_ns, gap_threshold_ns,
+        int(started[0]) if started.size else len(q_s),
+    )  # fmt: skip
     return {
         "delay_aligned_rms_rad": _rms(e_aligned),
         "delay_aligned_max_rad": aligned_max,
@@ -145,7 +197,123 @@ def tracking_metrics(
         "hold_s": hold * dt_s,
         "stable": is_stable(finished, finite, aligned_max, final_aligned),
         "sim_duration_s": len(q_s) * dt_s,
+        **gaps,
     }
+
+
+def gap_runs(gap_ns: np.ndarray, threshold_ns: int, first: int = 0) -> list[tuple[int, int]]:
+    """The gaps of a playout: its holds of at least ``threshold_ns``, from period ``first``.
+
+    Returns ``(start, end)`` period indices (``end``: the first period playing again, or
+    the length if none).
+    """
+    held = np.asarray(gap_ns) > 0
+    if not held.any():
+        return []
+    edges = np.diff(np.concatenate([[0], held.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1)
+    out = []
+    for a, b in zip(starts, ends, strict=True):
+        if a >= first and np.max(gap_ns[a:b]) >= threshold_ns:
+            out.append((int(a), int(b)))
+    return out
+
+
+def gap_metrics(
+    dt_s: float,
+    err: np.ndarray,
+    x_s: np.ndarray,
+    gap_m2s_ns: np.ndarray | None,
+    gap_s2m_ns: np.ndarray | None,
+    threshold_ns: int,
+    first: int = 0,
+) -> dict[str, Any]:
+    """What the gaps of both playouts did (``docs/metrics.md``, "Gaps").
+
+    Keys: ``gaps`` and ``gap_max_s`` (``{"m2s": ..., "s2m": ...}``: the slave's command
+    playout and the master's feedback playout), and over the command gaps:
+    ``excursion_max_m`` (the largest distance of the slave's handle from where it was
+    when a gap began, until its recovery: this includes following the master's motion
+    again), ``gap_travel_max_m`` (the same during the gaps themselves: how far the slave
+    went on its own), ``recovery_s`` (the longest time after a gap
+    until the delay-aligned error is back under max(1 mrad, 1.5 times its median over the
+    second before the gap) for 0.2 s, or until the run ended; null if it never is; a gap
+    that lasts until the run's end is not judged) and ``post_gap_rise_rad``
+    (the most the error rose, between a gap's end and its recovery or the next gap,
+    above its value at the gap's end: 0 for a slave that takes up the stream at once).
+
+    Args:
+        dt_s: loop period. [s]
+        err: delay-aligned error by slave period (max over joints, NaN before the first
+            command). [rad]
+        x_s: slave handle positions by slave period. [m]
+        gap_m2s_ns: the slave's command playout hold by slave period; None: unknown.
+        gap_s2m_ns: the master's feedback playout hold by master period; None: unknown.
+        threshold_ns: a hold at least this long is a gap. [ns]
+        first: the slave period of the first command (earlier holds are the start).
+    """
+    if gap_m2s_ns is None or gap_s2m_ns is None:
+        return dict.fromkeys(GAP_SUMMARY_KEYS)
+    per = round(dt_s * 1e9)
+    runs = {
+        "m2s": gap_runs(gap_m2s_ns, threshold_ns, first),
+        "s2m": gap_runs(gap_s2m_ns, threshold_ns, 0),
+    }
+    out: dict[str, Any] = {
+        "gaps": {d: len(r) for d, r in runs.items()},
+        "gap_max_s": {
+            d: max(((b - a) * per / 1e9 for a, b in r), default=0.0) for d, r in runs.items()
+        },  # fmt: skip
+    }
+    excursion = travel = rise = 0.0
+    recovery: float | None = 0.0
+    n = len(err)
+    settle = max(1, round(RECOVERY_HOLD_S / dt_s))
+    before = max(1, round(1.0 / dt_s))
+    m2s = runs["m2s"]
+    for i, (a, b) in enumerate(m2s):
+        if b >= n:
+            break  # still in the gap when the run ended: nothing to judge after it
+        nxt = m2s[i + 1][0] if i + 1 < len(m2s) else n
+        pre = err[max(first, a - before) : a]
+        pre = pre[np.isfinite(pre)]
+        limit = max(RECOVERY_FLOOR_RAD, 1.5 * float(np.median(pre)) if pre.size else 0.0)
+        rec_k = None
+        k = b
+        while k < n:
+            # under the limit for RECOVERY_HOLD_S, or until the run ended
+            bad = np.flatnonzero(~(err[k : k + settle] < limit))
+            if bad.size == 0:
+                rec_k = k
+                break
+            k += int(bad[-1]) + 1
+        end = rec_k if rec_k is not None else n
+        if rec_k is None:
+            recovery = None
+        elif recovery is not None:
+            recovery = max(recovery, (rec_k - b) * dt_s)
+        x0 = x_s[a]
+        excursion = max(excursion, _farthest(x_s[a : max(end, b) + 1], x0))
+        travel = max(travel, _farthest(x_s[a : b + 1], x0))
+        if math.isfinite(err[b]):
+            # until it recovered, or the next gap began
+            after = err[b : max(min(end, nxt), b + 1)]
+            if np.isfinite(after).any():
+                rise = max(rise, float(np.nanmax(after)) - float(err[b]))
+    out["excursion_max_m"] = excursion
+    out["gap_travel_max_m"] = travel
+    out["recovery_s"] = recovery
+    out["post_gap_rise_rad"] = rise
+    return out
+
+
+def _farthest(x: np.ndarray, x0: np.ndarray) -> float:
+    """The largest distance of the rows of ``x`` from ``x0`` (0 for none). [m]"""
+    if not len(x):
+        return 0.0
+    d = np.hypot(x[:, 0] - x0[0], x[:, 1] - x0[1])
+    return float(np.nanmax(d)) if np.isfinite(d).any() else math.nan
 
 
 # A contact is a force on the slave's handle above this. [N]
@@ -260,7 +428,8 @@ def playout_summary(record: Any, period_s: float) -> dict[str, Any]:
     ``late_fraction`` (arrived after their place was passed, of those received),
     ``skipped``, ``repeated``, ``interpolated``, ``reanchors``, ``duplicate``,
     ``hold_s`` (periods without a new position times the period), ``stretch_s`` (time the
-    playout delay was moving).
+    playout delay was moving), ``gaps`` and ``gap_max_s`` (its holds of at least
+    ``receiver.reanchor_gap_s``, and the longest).
     """
     if record is None:
         return {"received": 0}
@@ -276,6 +445,8 @@ def playout_summary(record: Any, period_s: float) -> dict[str, Any]:
         "duplicate": r.duplicate,
         "hold_s": r.repeated * period_s,
         "stretch_s": r.stretched * period_s,
+        "gaps": r.gaps,
+        "gap_max_s": r.gap_max_ns / 1e9,
     }
 
 

@@ -116,6 +116,8 @@ class Columns(NamedTuple):
     # the station's playout (PlayoutState fields): slave m2s, master s2m
     playout_offset_ns: np.ndarray  # D [ns]
     playout_target_ns: np.ndarray  # D* [ns]
+    playout_gap_ns: np.ndarray  # duration of the playout's current hold, 0 if playing [ns]
+    flags: np.ndarray  # the state message's flags (MasterState, SlaveState)
     # force reflection: master f_display_n, slave f_contact_n / f_ext_hat_n [N]
     f_display_n: np.ndarray | None
     f_contact_n: np.ndarray | None
@@ -302,18 +304,18 @@ class _Columns:
     """The per-period columns :class:`SimLog` keeps, written through typed views."""
 
     # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m, playout offset, target, f_display_n,
-    # passivity_j
+    # passivity_j, playout gap, flags
     master: Any
     _m: cython.double[:, ::1]
     # q_rad, x_m, tau_nm, cmd_seq, cmd_pos, playout offset, target, f_contact_n,
-    # f_ext_hat_n, penetration_m, passivity_j
+    # f_ext_hat_n, penetration_m, passivity_j, playout gap, flags
     slave: Any
     _s: cython.double[:, ::1]
 
     def __init__(self, n: int) -> None:
-        self.master = np.zeros((n, 17))
+        self.master = np.zeros((n, 19))
         self._m = self.master
-        self.slave = np.zeros((n, 16))
+        self.slave = np.zeros((n, 18))
         self._s = self.slave
 
     @cython.ccall
@@ -334,6 +336,8 @@ class _Columns:
         mv[k, 13] = mp.target_ns
         mv[k, 14], mv[k, 15] = m.f_display_n
         mv[k, 16] = m.passivity_j
+        mv[k, 17] = mp.gap_ns
+        mv[k, 18] = m.flags
         sv[k, 0], sv[k, 1] = s.q_rad
         sv[k, 2], sv[k, 3] = s.x_m
         sv[k, 4], sv[k, 5] = s.tau_nm
@@ -345,6 +349,8 @@ class _Columns:
         sv[k, 12], sv[k, 13] = s.f_ext_hat_n
         sv[k, 14] = s.penetration_m
         sv[k, 15] = s.passivity_j
+        sv[k, 16] = sp.gap_ns
+        sv[k, 17] = s.flags
 
     def columns(self, n: int) -> tuple[Columns, Columns]:
         """The first ``n`` rows, as named columns."""
@@ -358,14 +364,18 @@ class _Columns:
                 q_rad=m[:, 0:2].copy(), x_m=m[:, 2:4].copy(), p_e_rad=m[:, 4:6].copy(),
                 u_nm=m[:, 6:8].copy(), q_ref_rad=m[:, 8:10].copy(), x_ref_m=m[:, 10:12].copy(),
                 playout_offset_ns=m[:, 12].copy(), playout_target_ns=m[:, 13].copy(),
-                f_display_n=m[:, 14:16].copy(), passivity_j=m[:, 16].copy(), **no_slave,
+                f_display_n=m[:, 14:16].copy(), passivity_j=m[:, 16].copy(),
+                playout_gap_ns=m[:, 17].astype(np.int64), flags=m[:, 18].astype(np.int64),
+                **no_slave,
             ),
             Columns(
                 q_rad=s[:, 0:2].copy(), x_m=s[:, 2:4].copy(), tau_nm=s[:, 4:6].copy(),
                 cmd_seq=s[:, 6].astype(np.int64), cmd_pos=s[:, 7].copy(),
                 playout_offset_ns=s[:, 8].copy(), playout_target_ns=s[:, 9].copy(),
                 f_contact_n=s[:, 10:12].copy(), f_ext_hat_n=s[:, 12:14].copy(),
-                penetration_m=s[:, 14].copy(), passivity_j=s[:, 15].copy(), **no_master,
+                penetration_m=s[:, 14].copy(), passivity_j=s[:, 15].copy(),
+                playout_gap_ns=s[:, 16].astype(np.int64), flags=s[:, 17].astype(np.int64),
+                **no_master,
             ),
         )  # fmt: skip
 

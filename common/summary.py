@@ -36,6 +36,9 @@ def summarize(result: SimResult) -> dict[str, Any]:
         tau_s=s.tau_nm,
         cmd_pos=s.cmd_pos,
         finished=not log.diverged,
+        gap_m2s_ns=s.playout_gap_ns,
+        gap_s2m_ns=m.playout_gap_ns,
+        gap_threshold_ns=round(result.config.receiver.reanchor_gap_s * 1e9),
     )
     summary["wall_s"] = result.wall_s
     cfg = result.config

@@ -24,8 +24,10 @@ import os
 import secrets
 import sys
 import threading
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -86,7 +88,11 @@ def add_station_arguments(p: argparse.ArgumentParser) -> None:
         choices=REFERENCES,
         help="operator reference (default: config, five); give both stations the same",
     )
-    p.add_argument("--record", required=True, help="MCAP file of all traffic and state")
+    p.add_argument(
+        "--record",
+        metavar="PATH.mcap",
+        help="MCAP file of all traffic and state (default runs/ROLE-YYYYmmdd-HHMMSS.mcap)",
+    )
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument(
         "--set",
@@ -150,18 +156,26 @@ class _ZenohConfigAction(argparse.Action):
         namespace._zenoh_config_from = option_string
         path = str(values)
         if option_string == "--security":
-            role = parser.prog.removeprefix("teleop-")
-            path = station_config_path(path, role)
-            if not os.path.isfile(path):
-                raise UserError(f"--security: no {path} (run teleop-certs --stations {role},...)")
+            # the file is checked after parsing (config_of), so --help works on any line
+            path = station_config_path(path, parser.prog.removeprefix("teleop-"))
             namespace.security = str(values)
         namespace.zenoh_config = path
 
 
 def config_of(args: argparse.Namespace, **run: Any) -> Any:
-    """The station's configuration from its flags (``--environment`` is a ``--set``)."""
+    """The station's configuration from its flags (``--environment`` is a ``--set``).
+
+    Raises:
+        UserError: A bad flag value, setting or file (also ``--security DIR`` without the
+            station's identity).
+    """
     from plumbing.files import load_config  # noqa: PLC0415
 
+    if getattr(args, "security", None) is not None and not os.path.isfile(args.zenoh_config):
+        role = os.path.basename(args.zenoh_config).removesuffix(".json5")
+        raise UserError(
+            f"--security: no {args.zenoh_config} (run teleop-certs --stations {role},...)"
+        )
     sets = list(args.set)
     if args.environment is not None:
         sets.append(f"environment.kind={args.environment}")
@@ -169,6 +183,25 @@ def config_of(args: argparse.Namespace, **run: Any) -> Any:
         args.config, sets, robot=args.robot, rate_hz=args.rate_hz, reference=args.reference,
         **run,
     )  # fmt: skip
+
+
+def default_record_path(role: str, directory: str = "runs") -> str:
+    """Where a station records without ``--record``: ``runs/ROLE-YYYYmmdd-HHMMSS.mcap``.
+
+    The directory is created; a name already taken gets ``-1``, ``-2``, ... appended.
+
+    Args:
+        role: ``master`` or ``slave``.
+        directory: Folder of the logs, relative to the working directory.
+    """
+    folder = Path(directory)
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = f"{role}-{time.strftime('%Y%m%d-%H%M%S')}"
+    path, n = folder / f"{stem}.mcap", 0
+    while path.exists():
+        n += 1
+        path = folder / f"{stem}-{n}.mcap"
+    return str(path)
 
 
 def random_epoch() -> int:
@@ -240,15 +273,24 @@ class Station:
         self.args = args
         self.conf = conf
         self.channels = channels
-        # The live view binds its port first: a port in use must not cost the old log.
-        live = start_live(getattr(args, "live", None), name, rate_hz=1e9 / period_ns)
+        # SIGTERM (also from a dead supervisor, plumbing.supervise) takes SIGINT's path
+        # from here on: a signal while the log opens still ends with a finalized log.
+        self.stop = threading.Event()
+        self._restore = install_shutdown_signals(self.stop.set)
+        live = None
         try:
+            # The live view binds its port first: a port in use must not cost the old log.
+            live = start_live(getattr(args, "live", None), name, rate_hz=1e9 / period_ns)
+            if args.record is None:
+                args.record = default_record_path(name.removeprefix("teleop-"))
+                self.say(f"recording to {args.record}")
             rec = ThreadedRecorder(
                 args.record, metadata=metadata, flush_period_s=0.25, batch=RECORDER_BATCH
             )
         except BaseException:
             if live is not None:
                 live.close()
+            self._restore()
             raise
         self.rec = with_live(rec, live)
         self.ch_rx = self.rec.register(*channels.receive)
@@ -256,13 +298,11 @@ class Station:
         self.ch_state = self.rec.register(*channels.state)
         self.ch_playout = self.rec.register(*channels.playout)
         self.rec.flush()
-        self.stop = threading.Event()
         self.loop = DeadlineLoop(period_ns)
         self.session: zenoh.Session | None = None
         self.inbox: Any = None
         self.pub: zenoh.Publisher | None = None
         self._declared: list[Any] = []
-        self._restore = install_shutdown_signals(self.stop.set)
         self.periods = 0  # periods run = messages sent and states handed to the recorder
         self.received = 0  # messages received and handed to the recorder
         self.tx_dropped = 0  # messages the sender thread could not send (link stuck)
@@ -276,10 +316,23 @@ class Station:
         with contextlib.suppress(Exception):  # the recorder may be closed at exit
             self.rec.log_event(t_ns, level, self.name.removeprefix("teleop-"), text)
 
-    def connect(self) -> bool:
-        """Open the session and the station's subscriber and publisher; False if stopped."""
+    def connect(self, timeout_s: float = 0.0) -> bool:
+        """Open the session and the station's subscriber and publisher; False if stopped.
+
+        Args:
+            timeout_s: Give up after this long without the relay [s]; 0 = wait until
+                stopped.
+
+        Raises:
+            TimeoutError: No relay answered within ``timeout_s``.
+        """
+        if self.stop.is_set():
+            return False
         self.session = open_session(
-            self.conf, self.stop, lambda: self.say(f"connecting to relay at {self.args.connect}")
+            self.conf,
+            self.stop,
+            lambda: self.say(f"connecting to relay at {self.args.connect}"),
+            timeout_s=timeout_s,
         )
         if self.session is None:
             return False
@@ -296,7 +349,11 @@ class Station:
         return entity
 
     def run(self, step: PeriodStep, device: Device, n_max: int = -1) -> int:
-        """The paced loop until ``n_max`` periods (-1: until stopped); returns periods run."""
+        """The paced loop until ``n_max`` periods (-1: until stopped); returns periods run.
+
+        However the loop ends (its periods, a signal, an error), the device is then given
+        zero torque once, if it takes it.
+        """
         items = self.inbox.items
         write, rec_rx, rec_tx, rec_state = self.rec.write, self.ch_rx, self.ch_tx, self.ch_state
         rec_playout = self.ch_playout
@@ -335,6 +392,8 @@ class Station:
                     break
                 t_ns, late = loop.wait()
         finally:
+            with contextlib.suppress(Exception):  # a failed device: nothing more to do
+                apply((0.0, 0.0))
             gc.unfreeze()
             sys.setswitchinterval(switch)
             sender.close()
@@ -367,7 +426,8 @@ class Station:
             f"{self.name}: playout {direction}: added delay {p['added_delay_s'] * 1e3:.1f} ms, "
             f"late {p['late_fraction'] * 100:.2f} %, skipped {p['skipped']}, "
             f"repeated {p['repeated']}, interpolated {p['interpolated']}, "
-            f"re-anchors {p['reanchors']}, hold {p['hold_s']:.3f} s"
+            f"re-anchors {p['reanchors']}, hold {p['hold_s']:.3f} s, "
+            f"gaps {p['gaps']} (longest {p['gap_max_s']:.3f} s)"
         )
 
     def recorder_line(self, sent: str, state: str, received: str) -> str:

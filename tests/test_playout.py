@@ -237,9 +237,12 @@ def test_playout_invariants_on_random_streams(seed, mean_ms, std_ms, loss, step_
     started = pos >= 0
     moves = np.diff(pos[started])
     assert np.all(moves >= 0.0)
-    # more than 1 + max_rate only where a re-anchor jumps over messages that never came
+    # more than 1 + max_rate only at the end of a hold: a re-anchor, or the timeline
+    # resuming over messages that never came (or came too late)
     jumps = np.flatnonzero(moves > 1.1 + 1e-9)
-    assert np.all(np.diff(rows[started][:, 6])[jumps] == 1)
+    reanchored = np.diff(rows[started][:, 6])[jumps] == 1
+    after_hold = np.array([j > 0 and moves[j - 1] == 0.0 for j in jumps], dtype=bool)
+    assert np.all(reanchored | after_hold)
     assert pl.received == len(arrivals) == len(reasons)
     assert reasons.count("") + pl.late + pl.duplicate == pl.received
     accepted = [seq for (_, seq), r in zip(arrivals, reasons, strict=True) if r == ""]

@@ -52,7 +52,7 @@ WRITER = textwrap.dedent(
     i = 0
     while True:
         t = 10**9 + i * 1_000_000
-        state = MasterState(t, i, z, z, z, z, z, z, z, z, z, z, z, 0, -1, -1, 0, z, 0.0)
+        state = MasterState(t, i, z, z, z, z, z, z, z, z, z, z, z, 0, -1, -1, 0, z, 0.0, 0)
         rec.write(ch, t, state.encode())
         i += 1
         if i == 20_000:

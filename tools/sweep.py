@@ -38,6 +38,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -49,6 +50,8 @@ from common.config import ENVIRONMENTS, METHODS, REFERENCES, ROBOTS
 from common.errors import UserError
 from plumbing.cliargs import UserErrorParser, guarded, positive_float, positive_int
 from plumbing.files import read_text
+from plumbing.realtime import install_shutdown_signals
+from plumbing.supervise import PARENT_PID_ENV, end_with_parent
 from tools.cli import profiles_of
 
 PROG = "teleop-sweep"
@@ -76,6 +79,10 @@ class Case:
 
 def run_case(case: Case) -> dict[str, Any]:
     """The case's row: its identity, then its ``teleop-sim`` summary (or its error)."""
+    # A local cluster's worker dies with the sweep, even in the middle of a case (Dask's
+    # own watch of its parent waits for the GIL, which the compiled loop holds until the
+    # case ends). Nothing to save here: the rows are written by the sweep.
+    end_with_parent(signal.SIGKILL)
     row: dict[str, Any] = {
         "robot": case.robot,
         "method": case.method,
@@ -247,10 +254,32 @@ def dask_client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
             processes=True,
             dashboard_address=None,
             silence_logs=logging.ERROR,
+            # the workers are this process's children: run_case ties them to it
+            env={PARENT_PID_ENV: str(os.getpid())},
         ) as cluster,
         Client(cluster) as client,
     ):
-        yield client
+        try:
+            yield client
+        except KeyboardInterrupt:
+            _kill_workers(cluster)
+            raise
+
+
+def _kill_workers(cluster: Any) -> None:
+    """SIGKILL a local cluster's workers before it closes (interrupted sweep).
+
+    A worker in the middle of a case holds the GIL in the compiled loop and cannot answer
+    its nanny's stop request: the cluster would wait about 4 s for each before it
+    terminates them. The workers hold nothing to save, and the closed connections that
+    Dask then logs (with tracebacks) are no news.
+    """
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    for nanny in list(cluster.workers.values()):
+        with contextlib.suppress(Exception):
+            nanny.close_gracefully()  # Dask's "do not restart a worker that goes away"
+            if nanny.pid:
+                os.kill(nanny.pid, signal.SIGKILL)
 
 
 def run_sweep(cases: list[Case], client: Any, partial: Path, progress: bool) -> list[dict]:
@@ -296,7 +325,10 @@ def write_csv(rows: list[dict], path: Path) -> None:
 
 
 def format_table(rows: list[dict]) -> str:
-    """Profiles x methods, worst over the seeds: ``rms / max / final`` [mrad], ``U`` unstable."""
+    """Profiles x methods, worst over the seeds: ``rms / max / final`` [mrad], ``U`` unstable.
+
+    With gaps in the rows, a second table says what the slave did in them (:func:`gap_table`).
+    """
     methods = list(dict.fromkeys(r["method"] for r in rows))
     delays = list(dict.fromkeys(r["delay"] for r in rows))
 
@@ -325,6 +357,48 @@ def format_table(rows: list[dict]) -> str:
                 text += " **U**"
             cells.append(text)
         lines.append(f"| `{d}` | " + " | ".join(cells) + " |")
+    if any(r.get("gaps.m2s") or r.get("gaps.s2m") for r in rows):
+        lines += ["", gap_table(rows, methods, delays)]
+    return "\n".join(lines)
+
+
+def gap_table(rows: list[dict], methods: list[str], delays: list[str]) -> str:
+    """Profiles x methods, worst over the seeds: what the slave did in the command gaps.
+
+    Its travel on its own during the gaps / its excursion until recovered [mm], and the
+    recovery time [s] (``never``: some gap did not recover); the longest gap of each
+    direction [s].
+    """
+
+    def most(here: list[dict], key: str) -> float:
+        values = [r.get(key) for r in here]
+        if any(not isinstance(v, int | float) or not math.isfinite(v) for v in values):
+            return math.nan
+        return float(max(values))
+
+    lines = [
+        "| profile | longest gap m2s / s2m [s] | " + " | ".join(methods) + " |",
+        "|---|---|" + "---|" * len(methods),
+    ]
+    for d in delays:
+        here_d = [r for r in rows if r["delay"] == d and not r.get("error")]
+        longest = " / ".join(f"{most(here_d, f'gap_max_s.{x}'):.2g}" for x in ("m2s", "s2m"))
+        cells = []
+        for m in methods:
+            here = [r for r in here_d if r["method"] == m]
+            if not here:
+                cells.append("error")
+                continue
+            if not any(r.get("gaps.m2s") for r in here):
+                cells.append("-")
+                continue
+            rec = most(here, "recovery_s")
+            cells.append(
+                f"{most(here, 'gap_travel_max_m') * 1e3:.2g} / "
+                f"{most(here, 'excursion_max_m') * 1e3:.2g} mm, "
+                + (f"{rec:.2g} s" if math.isfinite(rec) else "never")
+            )
+        lines.append(f"| `{d}` | {longest} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -394,9 +468,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         cases = cases_of(args)
         out = Path(args.out)
         final, partial = out / "sweep.csv", out / "sweep.csv.partial"
-        with dask_client(args.workers, args.scheduler) as client:
-            out.mkdir(parents=True, exist_ok=True)
-            rows = run_sweep(cases, client, partial, progress=not args.quiet)
+        # SIGTERM as SIGINT (KeyboardInterrupt): the cluster closes on the way out
+        restore = install_shutdown_signals()
+        try:
+            with dask_client(args.workers, args.scheduler) as client:
+                out.mkdir(parents=True, exist_ok=True)
+                rows = run_sweep(cases, client, partial, progress=not args.quiet)
+        finally:
+            restore()
         write_csv(rows, final)
         partial.unlink(missing_ok=True)
         (out / "sweep.md").write_text(format_table(rows) + "\n")

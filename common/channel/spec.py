@@ -53,7 +53,11 @@ _SPEC_FORMS = {
     "trace": "trace:PATH.csv[,hold|linear][,loop|once]",
     "step": "step:BEFORE_S,AFTER_S,AT_S[,STD_S]",
     "ramp": "ramp:FROM_S,TO_S,START_S,END_S[,STD_S]",
+    "spike": "spike:BASE_S,EXTRA_S,WIDTH_S,EVERY_S[,STD_S]",
+    "flap": "flap:LOW_S,HIGH_S,PERIOD_S[,STD_S]",
 }
+# Number of required values of each shape spec (an optional STD_S may follow).
+_SHAPE_VALUES = {"step": 3, "ramp": 4, "spike": 4, "flap": 3}
 _PROFILE_KEYS = ("delay", "ordering", "loss", "duplicate", "min_delay_s")
 
 
@@ -102,7 +106,7 @@ def parse_delay_model(
             return UniformDelay(*_numbers(text, kind, body, 2))
         if kind == "ar1":
             return Ar1Delay(*_numbers(text, kind, body, 3))
-        if kind in ("step", "ramp"):
+        if kind in _SHAPE_VALUES:
             return _shape(text, kind, body)
     except UserError as exc:
         if str(exc).startswith("bad delay spec"):
@@ -112,26 +116,47 @@ def parse_delay_model(
 
 
 def _shape(text: str, kind: str, body: str) -> TraceDelay:
-    """A step or ramp of the delay at a time since the channel's first message."""
-    n = 3 if kind == "step" else 4
+    """A shape of the delay over the time since the channel's first message.
+
+    ``step``: ``BEFORE_S`` until ``AT_S``, then ``AFTER_S``. ``ramp``: ``FROM_S`` until
+    ``START_S``, linearly to ``TO_S`` at ``END_S``, then held. ``spike``: ``BASE_S``, plus
+    ``EXTRA_S`` during the last ``WIDTH_S`` of every ``EVERY_S`` (a route change that sends
+    the traffic through a slower path; first spike at ``EVERY_S - WIDTH_S``). ``flap``:
+    ``LOW_S`` for the first half of every ``PERIOD_S``, ``HIGH_S`` for the second (a route
+    that flaps between two paths). Optional Gaussian jitter ``STD_S`` on every message.
+    """
+    n = _SHAPE_VALUES[kind]
     values = _numbers(text, kind, body, n + 1 if body.count(",") == n else n)
     std_s = values[n] if len(values) > n else 0.0
+    end = "once"
     if kind == "step":
         before, after, at = values[:3]
         if at <= 0.0:
             raise UserError(f"step time AT_S must be > 0, got {at!r}")
         times, delays, interpolation = (0.0, at), (before, after), "hold"
-    else:
+    elif kind == "ramp":
         start_d, end_d, t0, t1 = values[:4]
         if not 0.0 <= t0 < t1:
             raise UserError(f"ramp needs 0 <= START_S < END_S, got {t0!r}, {t1!r}")
         times, delays, interpolation = (0.0, t0, t1), (start_d, start_d, end_d), "linear"
         if t0 == 0.0:
             times, delays = (0.0, t1), (start_d, end_d)
+    elif kind == "spike":
+        base, extra, width, every = values[:4]
+        if not 0.0 < width < every:
+            raise UserError(f"spike needs 0 < WIDTH_S < EVERY_S, got {width!r}, {every!r}")
+        times, delays = (0.0, every - width, every), (base, base + extra, base)
+        interpolation, end = "hold", "loop"
+    else:
+        low, high, period = values[:3]
+        if period <= 0.0:
+            raise UserError(f"flap PERIOD_S must be > 0, got {period!r}")
+        times, delays = (0.0, 0.5 * period, period), (low, high, low)
+        interpolation, end = "hold", "loop"
     shape = f"{kind}:" + ",".join(_fmt(v) for v in values[:n])
     if std_s:
         shape += f",{_fmt(std_s)}"
-    return TraceDelay(times, delays, interpolation, "once", "", std_s, shape)
+    return TraceDelay(times, delays, interpolation, end, "", std_s, shape)
 
 
 def _parse_trace_spec(

@@ -2,7 +2,10 @@ r"""Delay-compensating controllers behind one interface, selectable by name.
 
 Every method splits into a master part (this module's ``step``) and a generic slave law that
 the command describes, ``tau_s = tau + kp (q_ref - q) + kd (dq_ref - dq)`` (plus the slave
-DOB when the command's DOB flag is set), so the slave station is method-agnostic.
+DOB when the command's DOB flag is set), so the slave station is method-agnostic. The
+predictors (smo, smo-dc, cdob) send the slave state their law assumed for the command as
+``q_ref, dq_ref`` with zero gains (``COMMAND_FLAG_STATE_REF``): unused while commands play,
+it is where the slave returns to when it re-engages after a gap (``docs/playout.md``).
 
 Methods (same DOBs and the same PD gains wherever the methods share them):
 
@@ -69,9 +72,28 @@ from common.control.smo import (
 from common.errors import UserError
 from common.messages import COMMAND_FLAG_SLAVE_DOB as FLAG_SLAVE_DOB
 from common.messages import COMMAND_FLAG_SLAVE_RFOB as FLAG_SLAVE_RFOB
+from common.messages import COMMAND_FLAG_STATE_REF as FLAG_STATE_REF
 from common.messages import COMMAND_FLAG_TDPA as FLAG_TDPA
 from common.messages import COMMAND_FLAG_WAVE as FLAG_WAVE
+from common.messages import (
+    FEEDBACK_FLAG_GAP_STOP,
+    FEEDBACK_FLAG_REENGAGING,
+    FEEDBACK_FLAG_WATCHDOG_HOLD,
+)
 from common.records import ZERO, Int, Pair
+
+# Feedback of a slave not applying its commands as sent: the stop of a gap, the
+# re-engagement after it, the watchdog's hold.
+FEEDBACK_NOT_APPLYING = (
+    FEEDBACK_FLAG_GAP_STOP | FEEDBACK_FLAG_REENGAGING | FEEDBACK_FLAG_WATCHDOG_HOLD
+)
+# smo-dc takes a measurement that returns after a gap in over this long. [s]
+INTAKE_S = 0.2
+# cdob recomputes a feedback gap of at most this many periods when it ends. [-]
+REPLAY_MAX = 4000
+# A feedback playout that moves more than this in one period jumped over missing
+# measurements (a gap); steady playout moves 1 +- receiver.max_rate. [periods]
+OBSERVER_JUMP = 2.0
 
 METHODS = ("smo", "smo-dc", "pd", "plike", "cdob", "pf", "wave", "tdpa", "smo-fr")
 #: The force-reflecting methods (docs/force.md): the slave reports the environment's force.
@@ -117,6 +139,8 @@ class ControlInput:
     force: FeedbackForce = NO_FEEDBACK_FORCE
     # the operator's torque on the master joints, J^T F_h (measured) [N m]
     tau_hand: Pair = ZERO
+    # Feedback.flags of the feedback played (the slave's stop, re-engagement, hold)
+    fb_flags: Int = 0
 
 
 @cython.dataclasses.dataclass
@@ -147,11 +171,21 @@ class ControllerState:
     aligned: bool
     # smo-dc: ring of past predictions, index k % len (mutated in place, owned by this state)
     history: list | None
-    # cdob: network-disturbance estimate, its model response (p, w), last u, last w_d
+    # cdob: (core, anchor, sent): the core (network-disturbance estimate, its model
+    # response p and w, last u, last w_d and p_d), the core when a feedback gap began
+    # (None: none) and the torques sent since
     cdob: tuple | None
     # wave: (channel energy in, filtered v); tdpa: (E_in, E_out, E_PC); smo-fr: the
     # SurfaceEstimate
     port: Any = None
+    # smo-dc: (k_cmd, p_d, w_d) of the newest feedback of a slave that was applying its
+    # commands (not stopped by a gap, nor re-engaging): the correction's measurement
+    echo: Any = None
+    # the SMO's observer waited for such feedback in the last period
+    frozen: bool = False
+    # smo-dc: (k, echo) while a new measurement comes in after a gap: the correction
+    # blends from the one of that older echo (None: not blending)
+    intake: Any = None
 
 
 @cython.ccall
@@ -276,7 +310,7 @@ class Controller:
         history = None
         if m == "smo-dc":
             history = [(q0[0], q0[1], 0.0, 0.0)] * self.history_len
-        cdob = (ZERO, ZERO, ZERO, ZERO, ZERO) if m == "cdob" else None
+        cdob = ((ZERO, ZERO, ZERO, ZERO, ZERO, q0), None, ()) if m == "cdob" else None
         port = {"wave": (0.0, 0.0, 0.0), "tdpa": (0.0, 0.0, 0.0), "smo-fr": NO_SURFACE}.get(m)
         return ControllerState(smo=smo_state, aligned=False, history=history, cdob=cdob, port=port)
 
@@ -296,7 +330,7 @@ class Controller:
         return ControllerState(smo_state, True, history, state.cdob, state.port)
 
     @cython.ccall
-    def _corrected(self, s: SmoState, inp: ControlInput, h: tuple, age_s: float) -> tuple:
+    def _corrected(self, s: SmoState, p_d: Pair, w_d: Pair, h: tuple, age_s: float) -> tuple:
         """smo-dc: the prediction plus the measured mismatch, carried forward ``age_s``.
 
         The mismatch ``(x_d - x_e[k_cmd])`` between the slave and the prediction made for
@@ -308,14 +342,37 @@ class Controller:
         w_out = [0.0, 0.0]
         for i in (0, 1):
             a: float = self.b_nom[i] / self.J_nom[i]
-            dp: float = inp.p_d[i] - h[i]
-            dw: float = inp.w_d[i] - h[2 + i]
+            dp: float = p_d[i] - h[i]
+            dw: float = w_d[i] - h[2 + i]
             at: float = a * age_s
             decay: float = math.exp(-at)
             reach: float = (1.0 - decay) / a if at > 1e-9 else age_s
             p_out[i] = s.p_e[i] + dp + dw * reach
             w_out[i] = s.w_e[i] + dw * decay
         return (p_out[0], p_out[1]), (w_out[0], w_out[1])
+
+    @cython.ccall
+    def _intake(
+        self, s: SmoState, hist: list, intake: tuple, p_est: Pair, w_est: Pair, k: Int
+    ) -> tuple:
+        """smo-dc after a gap: blend the correction from the older echo's to the new one.
+
+        Over ``INTAKE_S`` (smoothstep), so that the command does not jump when a new
+        measurement returns. Returns the blended estimate and the intake (None when done).
+        """
+        n = self.history_len
+        x: float = (k - intake[0]) * self.dt_s / INTAKE_S
+        old = intake[1]
+        if x >= 1.0 or k - old[0] >= n - 1:
+            return p_est, w_est, None
+        h = _history_at(hist, old[0], n)
+        hp, hw = self._corrected(s, old[1], old[2], h, (k - old[0]) * self.dt_s)
+        lam: float = x * x * (3.0 - 2.0 * x)
+        return (
+            (hp[0] + lam * (p_est[0] - hp[0]), hp[1] + lam * (p_est[1] - hp[1])),
+            (hw[0] + lam * (w_est[0] - hw[0]), hw[1] + lam * (w_est[1] - hw[1])),
+            intake,
+        )
 
     @cython.ccall
     def _smo_step(self, state: ControllerState, inp: ControlInput) -> tuple:
@@ -327,14 +384,30 @@ class Controller:
             state = self._align(state, inp.p_d)
         s = state.smo
         p_est, w_est = s.p_e, s.w_e
+        echo = state.echo
+        intake = state.intake
         if m == "smo-dc":
             hist = state.history
             n = self.history_len
             hist[inp.k % n] = (s.p_e[0], s.p_e[1], s.w_e[0], s.w_e[1])
             pos: float = inp.fb_cmd_pos
+            if inp.fb_flags & FEEDBACK_NOT_APPLYING:
+                # The slave stopped for a gap (or re-engages, or holds): its state is not
+                # the response to the commands, and it returns to the prediction when it
+                # re-engages. The correction keeps the last measurement of a slave that
+                # applied them, carried forward.
+                pos = -1.0 if echo is None else echo[0]
+            elif pos >= 0.0:
+                resumed = state.frozen or inp.fb_advance > OBSERVER_JUMP
+                if resumed and echo is not None and intake is None:
+                    # the new measurement comes in over INTAKE_S, not as a jump
+                    intake = (inp.k, echo)
+                echo = (pos, inp.p_d, inp.w_d)
             if pos >= 0.0 and inp.k - pos < n - 1:
                 h = _history_at(hist, pos, n)
-                p_est, w_est = self._corrected(s, inp, h, (inp.k - pos) * self.dt_s)
+                p_est, w_est = self._corrected(s, echo[1], echo[2], h, (inp.k - pos) * self.dt_s)
+            if intake is not None:
+                p_est, w_est, intake = self._intake(s, hist, intake, p_est, w_est, inp.k)
         u = (
             kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
             kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
@@ -342,8 +415,10 @@ class Controller:
         port = state.port
         model_u = u
         tau_master = ZERO
-        flags = FLAG_SLAVE_DOB
-        q_ref, dq_ref, kp_s, kd_s = ZERO, ZERO, ZERO, ZERO
+        # the estimate the law used is where the slave is meant to be when this command
+        # applies: the slave returns there after a gap
+        flags = FLAG_SLAVE_DOB | FLAG_STATE_REF
+        q_ref, dq_ref, kp_s, kd_s = p_est, w_est, ZERO, ZERO
         if m == "smo-fr":
             # The operator's torque goes forward (the same nominal slave then moves as the
             # master does); the environment, estimated from the delayed feedback, acts on
@@ -367,12 +442,35 @@ class Controller:
             # where the model, environment included, says it is when this command applies.
             q_ref, dq_ref = s.p_e, s.w_e
             kp_s, kd_s = self.local_gains
+        advance: float = inp.fb_advance
+        frozen: bool = False
+        if inp.fb_flags & FEEDBACK_NOT_APPLYING:
+            # The slave stopped for a gap (or re-engages toward the prediction, or holds):
+            # its motion is not the response to the commands, and the observer must not
+            # correct the prediction toward it. The observer waits.
+            advance = 0.0
+            frozen = True
+        elif state.frozen or advance > OBSERVER_JUMP:
+            # After that, or after the feedback playout jumped over missing measurements
+            # (a gap), the observer restarts on the new measurement instead of integrating
+            # the whole gap in one step (whose correction would kick the prediction); the
+            # prediction itself goes on.
+            if advance > 1.0:
+                advance = 1.0
+            half: float = 0.5 * advance * self.dt_s
+            s = SmoState(
+                (inp.p_d[0] - half * inp.w_d[0], inp.p_d[1] - half * inp.w_d[1]), s.eta,
+                s.p_e, s.w_e,
+            )  # fmt: skip
         new = ControllerState(
-            smo_step(self.smo, s, model_u, inp.p_d, inp.w_d, inp.fb_advance),
+            smo_step(self.smo, s, model_u, inp.p_d, inp.w_d, advance),
             state.aligned,
             state.history,
             None,
             port,
+            echo,
+            frozen,
+            intake,
         )
         return new, ControlOutput(u, q_ref, dq_ref, kp_s, kd_s, flags, tau_master, p_est, w_est)
 
@@ -459,36 +557,114 @@ class Controller:
             return state, ControlOutput(
                 ZERO, q_m, ZERO, K, kd_s, flags, tau_master, inp.p_d, inp.w_d
             )
-        # cdob
-        d_prev, pz, wz, u_prev, w_prev = state.cdob
+        return self._cdob_step(state, inp)
+
+    @cython.ccall
+    def _cdob_period(self, core: tuple, p_d: Pair, w_d: Pair, lag: float) -> tuple:
+        """One CDOB period on the measurement ``p_d, w_d``: the estimate and the new core.
+
+        ``core`` is ``(d_net, pz, wz, u_prev, w_prev, p_prev)``: the network-disturbance
+        estimate, its nominal model response (position, velocity), the last torque sent
+        and the last measurement. Returns ``(p_est, w_est, core)`` with the torque of the
+        new core left to the caller (``u_prev`` unchanged).
+        """
+        d_prev, pz, wz, u_prev, w_prev, p_prev = core
         a = self.cdob_pole
         d_hat = [0.0, 0.0]
         pz_new = [0.0, 0.0]
         wz_new = [0.0, 0.0]
-        lag: float = 1.0 - inp.fb_advance
         for i in (0, 1):
             al, be, ga, de = self.cdob_zoh[i]
             # The exact residual of the nominal model over the last period (as the DOB):
             # the torque sent minus the torque that explains the newest velocity sample.
-            residual: float = u_prev[i] - (inp.w_d[i] - al * w_prev[i]) / be
+            residual: float = u_prev[i] - (w_d[i] - al * w_prev[i]) / be
             d_hat[i] = a * d_prev[i] + (1.0 - a) * residual
             # While the feedback playout holds (or runs slow), the measurement's time lags
             # the master's: its own motion w_d over the lag belongs to the estimate.
-            pz_new[i] = pz[i] + ga * wz[i] + de * d_hat[i] + lag * ga * inp.w_d[i]
+            pz_new[i] = pz[i] + ga * wz[i] + de * d_hat[i] + lag * ga * w_d[i]
             wz_new[i] = al * wz[i] + be * d_hat[i]
-        p_est = (inp.p_d[0] + pz_new[0], inp.p_d[1] + pz_new[1])
-        w_est = (inp.w_d[0] + wz_new[0], inp.w_d[1] + wz_new[1])
+        p_est = (p_d[0] + pz_new[0], p_d[1] + pz_new[1])
+        w_est = (w_d[0] + wz_new[0], w_d[1] + wz_new[1])
+        return p_est, w_est, (
+            (d_hat[0], d_hat[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u_prev,
+            (w_d[0], w_d[1]), (p_d[0], p_d[1]),
+        )  # fmt: skip
+
+    @cython.ccall
+    def _cdob_step(self, state: ControllerState, inp: ControlInput) -> tuple:
+        """cdob: the estimate ``x_d + P_n d_net`` and PD on it.
+
+        Over a gap of the feedback (the playout holds for ``H`` periods, then jumps ``N``
+        measurement periods ahead), the residual of the held measurement explains no
+        motion of the slave. When the measurement returns, the estimate is recomputed
+        from where the gap began over the ``H + 1`` periods with the torques that were
+        sent and the measurement bridged by the cubic Hermite curve between the states
+        before and after the gap (positions and velocities consistent), as if it had
+        arrived; the estimate then goes on from there.
+        """
+        kp, kd = self.gains
+        core, anchor, sent = state.cdob
+        lag: float = 1.0 - inp.fb_advance
+        if inp.fb_advance > OBSERVER_JUMP and anchor is not None and len(sent) < REPLAY_MAX:
+            h: Int = len(sent)
+            n: float = inp.fb_advance
+            span_s: float = n * self.dt_s
+            pa, wa = anchor[5], anchor[4]
+            pb, wb = inp.p_d, inp.w_d
+            step_lag: float = 1.0 - n / (h + 1)
+            core = anchor
+            j: Int
+            for j in range(1, h + 1):
+                x: float = j / (h + 1.0)
+                p_j, w_j = _hermite(pa, wa, pb, wb, x, span_s)
+                _, _, core = self._cdob_period(core, p_j, w_j, step_lag)
+                core = (core[0], core[1], core[2], sent[j - 1], core[4], core[5])
+            p_est, w_est, core = self._cdob_period(core, pb, wb, step_lag)
+            anchor = None
+            sent = ()
+        else:
+            held: bool = inp.fb_advance <= 0.0 and inp.fb_seq >= 0
+            if held and anchor is None:
+                anchor = core
+            elif not held:
+                anchor = None
+                sent = ()
+            p_est, w_est, core = self._cdob_period(core, inp.p_d, inp.w_d, lag)
+        q_m, dq_m = inp.q_m, inp.dq_m
         u = (
             kp[0] * (q_m[0] - p_est[0]) + kd[0] * (dq_m[0] - w_est[0]),
             kp[1] * (q_m[1] - p_est[1]) + kd[1] * (dq_m[1] - w_est[1]),
         )
-        cd = (
-            (d_hat[0], d_hat[1]), (pz_new[0], pz_new[1]), (wz_new[0], wz_new[1]), u,
-            (inp.w_d[0], inp.w_d[1]),
-        )  # fmt: skip
-        return ControllerState(None, False, None, cd, None), ControlOutput(
-            u, ZERO, ZERO, ZERO, ZERO, FLAG_SLAVE_DOB, ZERO, p_est, w_est
+        if anchor is not None:
+            sent = (*sent, u)
+        core = (core[0], core[1], core[2], u, core[4], core[5])
+        return ControllerState(None, False, None, (core, anchor, sent), None), ControlOutput(
+            u, p_est, w_est, ZERO, ZERO, FLAG_SLAVE_DOB | FLAG_STATE_REF, ZERO, p_est, w_est
         )
+
+
+@cython.ccall
+def _hermite(pa: Pair, wa: Pair, pb: Pair, wb: Pair, x: float, span_s: float) -> tuple:
+    """The cubic Hermite curve from ``(pa, wa)`` to ``(pb, wb)`` over ``span_s`` at ``x``.
+
+    Returns ``(p, w)`` at the fraction ``x`` of the span; ``w`` is the curve's derivative,
+    so the bridged measurement's position and velocity agree.
+    """
+    x2: float = x * x
+    x3: float = x2 * x
+    h00: float = 2.0 * x3 - 3.0 * x2 + 1.0
+    h10: float = x3 - 2.0 * x2 + x
+    h01: float = 3.0 * x2 - 2.0 * x3
+    h11: float = x3 - x2
+    d00: float = 6.0 * x2 - 6.0 * x
+    d10: float = 3.0 * x2 - 4.0 * x + 1.0
+    d11: float = 3.0 * x2 - 2.0 * x
+    p = [0.0, 0.0]
+    w = [0.0, 0.0]
+    for i in (0, 1):
+        p[i] = h00 * pa[i] + h10 * span_s * wa[i] + h01 * pb[i] + h11 * span_s * wb[i]
+        w[i] = (d00 * (pa[i] - pb[i])) / span_s + d10 * wa[i] + d11 * wb[i]
+    return (p[0], p[1]), (w[0], w[1])
 
 
 def make_controller(

@@ -138,6 +138,8 @@ def playout_params(config: Config) -> PlayoutParams:
         deadband_spread=r.deadband_spread,
         max_added_ns=round(r.max_added_s * NS_PER_S),
         reanchor_gap_ns=round(r.reanchor_gap_s * NS_PER_S),
+        # a run of missing messages shorter than a gap is bridged by the blend
+        bridge=max(1, round(r.reanchor_gap_s * NS_PER_S / p)),
         prime_ns=round(r.prime_s * NS_PER_S),
     )
 
@@ -155,6 +157,10 @@ def slave_params(config: Config) -> SlaveParams:
         max_command_torque_nm=s.max_command_torque_nm,
         max_command_angle_rad=s.max_command_angle_rad,
         max_hold_reach_rad=s.max_hold_reach_rad,
+        gap_ns=round(config.receiver.reanchor_gap_s * 1e9),
+        gap_reach_m=s.gap_reach_m,
+        reengage_ns=round(s.reengage_s * 1e9),
+        max_rate=config.receiver.max_rate,
         model=nominal_robot(config),
         rfob_pole=math.exp(-config.force.rfob_cutoff_rad_s * config.run.dt_s),
         force_sensor=config.force.source == "sensor",

@@ -34,10 +34,27 @@ import cython
 from common.control.controllers import ControlInput, Controller, ControllerState, ControlOutput
 from common.control.dob import DobParams, DobState, dob_init, dob_step
 from common.control.force import NO_FEEDBACK_FORCE, FeedbackForce, handle_force
-from common.messages import DIRECTION_S2M, NO_SEQ, Command, Feedback, MasterState, PlayoutState
+from common.messages import (
+    DIRECTION_S2M,
+    FEEDBACK_FLAG_GAP_STOP,
+    FEEDBACK_FLAG_WATCHDOG_HOLD,
+    MASTER_FLAG_COMMAND_GAP,
+    MASTER_FLAG_FEEDBACK_GAP,
+    NO_SEQ,
+    Command,
+    Feedback,
+    MasterState,
+    PlayoutState,
+)
 from common.model.devices import DeviceReading
 from common.records import ZERO, Int, Pair
-from common.station.playout import MALFORMED, Playout, PlayoutParams, count_reason
+from common.station.playout import (
+    MALFORMED,
+    OWN_STALL_NS,
+    Playout,
+    PlayoutParams,
+    count_reason,
+)
 
 # A feedback stream silent for this long may be replaced by another slave epoch. [ns]
 FEEDBACK_GONE_NS = 500_000_000
@@ -79,6 +96,7 @@ class MasterCoreState:
     playout: Playout  # the feedback playout (mutable, owned by this state)
     play_epoch: Int  # slave epoch of the playout's timeline (0: none yet)
     fb_force: FeedbackForce  # the force-reflection part of the feedback played
+    fb_flags: Int  # Feedback.flags of the feedback played (the slave's gap stop, hold)
 
 
 @cython.dataclasses.dataclass
@@ -121,6 +139,7 @@ def master_init(params: MasterParams, q0: Pair, epoch: int, dq0: Pair = ZERO) ->
         playout=Playout(params.playout),
         play_epoch=0,
         fb_force=NO_FEEDBACK_FORCE,
+        fb_flags=0,
     )
 
 
@@ -128,7 +147,7 @@ def _rejected(s: MasterCoreState, reason: str) -> MasterCoreState:
     return MasterCoreState(
         s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, s.fb_seq, s.fb_epoch, s.p_d, s.w_d,
         s.fb_cmd_pos, s.rejected + 1, count_reason(s.reject_reasons, reason), s.fb_time_ns,
-        s.rtt_ns, s.playout, s.play_epoch, s.fb_force,
+        s.rtt_ns, s.playout, s.play_epoch, s.fb_force, s.fb_flags,
     )  # fmt: skip
 
 
@@ -136,7 +155,7 @@ def _arrived(s: MasterCoreState, rtt_ns: Int, play_epoch: Int) -> MasterCoreStat
     return MasterCoreState(
         s.k, s.epoch, s.ctrl, s.dob, s.tau_total_prev, s.fb_seq, s.fb_epoch, s.p_d, s.w_d,
         s.fb_cmd_pos, s.rejected, s.reject_reasons, s.fb_time_ns, rtt_ns, s.playout, play_epoch,
-        s.fb_force,
+        s.fb_force, s.fb_flags,
     )  # fmt: skip
 
 
@@ -193,6 +212,7 @@ def master_receive(
             _blend(a.wave_v, b.wave_v, f, g),
             f * a.energy_j + g * b.energy_j,
         ),
+        a.flags,
     )  # fmt: skip
 
 
@@ -229,7 +249,7 @@ def master_step(
     out: ControlOutput
     inp = ControlInput(
         state.k, q_m, dq_m, state.p_d, state.w_d, state.fb_cmd_pos, state.fb_seq, fb_advance,
-        state.fb_force, tau_hand,
+        state.fb_force, tau_hand, state.fb_flags,
     )  # fmt: skip
     ctrl_state, out = ctrl.step(state.ctrl, inp)
     dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_total_prev, dq_m)
@@ -246,9 +266,25 @@ def master_step(
         s.k + 1, s.epoch, ctrl_state, dob_state,
         (tau_motor[0] + tau_hand[0], tau_motor[1] + tau_hand[1]), s.fb_seq, s.fb_epoch,
         s.p_d, s.w_d, s.fb_cmd_pos, s.rejected, s.reject_reasons, s.fb_time_ns, s.rtt_ns,
-        s.playout, s.play_epoch, s.fb_force,
+        s.playout, s.play_epoch, s.fb_force, s.fb_flags,
     )  # fmt: skip
     return new, MasterOutput(out, tau_motor, tau_hat)
+
+
+@cython.ccall
+def gap_flags(params: MasterParams, state: MasterCoreState) -> Int:
+    """``MasterState.flags``: a gap of the feedback, a command gap the slave reports.
+
+    The operator's cue: the feedback playout holds for at least its re-anchor gap (no
+    new slave state: the prediction runs on the commands alone), or the feedback played
+    says the slave's stop law runs (its commands stopped arriving).
+    """
+    flags: Int = 0
+    if state.playout.gap_ns >= params.playout.reanchor_gap_ns:
+        flags |= MASTER_FLAG_FEEDBACK_GAP
+    if state.fb_flags & (FEEDBACK_FLAG_GAP_STOP | FEEDBACK_FLAG_WATCHDOG_HOLD):
+        flags |= MASTER_FLAG_COMMAND_GAP
+    return flags
 
 
 @cython.ccall
@@ -301,7 +337,10 @@ def master_period(
     # Before the first feedback the slave is assumed at rest where it started (section V),
     # a measurement whose time advances with the master's.
     fb_advance: float = 1.0 if state.fb_seq < 0 else 0.0
-    if playout.advance(t_ns):
+    moved: bool = playout.advance(t_ns)
+    if late_ns > OWN_STALL_NS and playout.gap_ns > 0:
+        playout.forgive()  # the receiver's own stall is not a gap
+    if moved:
         state = master_receive(state, playout.lower, playout.upper, playout.frac, t_ns)
         fb_advance = playout.position - before if before >= 0.0 else 1.0
     q, dq = reading.q_rad, reading.dq_rad_s
@@ -333,6 +372,7 @@ def master_period(
         state.rejected,
         handle_force(reading.jacobian, c.tau_master),
         c.passivity_j,
+        gap_flags(params, state),
     )
     return state, MasterPeriod(
         mo.tau_motor, command, log, playout.record(stamp_ns, seq, DIRECTION_S2M)

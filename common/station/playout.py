@@ -79,6 +79,9 @@ DUPLICATE = "duplicate"
 # ... or its seq does not fit its arrival time: its relative transit is farther than
 # max_added from the window's median (a forged or foreign seq; it would move the timeline).
 IMPLAUSIBLE = "implausible-seq"
+# A period that starts later than this is the receiver's own stall (its loop catches up):
+# a hold in it is not a gap (Playout.forgive). [ns]
+OWN_STALL_NS = 2_000_000
 # The first release waits at least this many times the transit spread seen so far. [-]
 PRIME_SPREADS = 1.5
 
@@ -107,6 +110,7 @@ class PlayoutParams:
     deadband_spread: float  # ... or this fraction of the window's spread, if more [-]
     max_added_ns: Int  # cap of the target above the window's fastest message [ns]
     reanchor_gap_ns: Int  # a gap at least this long ends with a re-anchor [ns]
+    bridge: Int  # a blend bridges at most this many missing messages [-]
     prime_ns: Int  # statistics gathered before the first release [ns]
 
 
@@ -135,6 +139,8 @@ class Playout:
     scan: Int  # next seq the position will pass
     gap_ns: Int  # duration of the current hold [ns]
     headroom_ns: float  # quantile minus median plus margin when the hold began [ns]
+    hold_offset_ns: float  # the offset when the hold began [ns]
+    hole: bool  # the hold is a hole: the messages after it wait at their places
     moving: bool  # the offset is on its way to the target
     _items: dict  # seq -> (message, arrival time [ns])
     _fifo: Any  # relative transits in arrival order (deque)
@@ -151,6 +157,10 @@ class Playout:
     reanchors: Int
     implausible: Int
     added_ns_sum: float
+    gaps: Int  # holds of at least reanchor_gap (runs of them count once)
+    gap_max_ns: Int  # the longest [ns]
+    _run_ns: Int  # length of the current run of holds [ns]
+    _run_counted: bool
     _implausible_run: Int  # implausible messages in a row
 
     def __init__(self, params: PlayoutParams) -> None:
@@ -158,6 +168,8 @@ class Playout:
         self.received = self.late = self.duplicate = self.released = 0
         self.skipped = self.repeated = self.interpolated = self.stretched = 0
         self.reanchors = self.implausible = self._implausible_run = 0
+        self.gaps = self.gap_max_ns = self._run_ns = 0
+        self._run_counted = False
         self.added_ns_sum = 0.0
         self.reset()
 
@@ -177,6 +189,8 @@ class Playout:
         self.scan = 0
         self.gap_ns = 0
         self.headroom_ns = 0.0
+        self.hold_offset_ns = 0.0
+        self.hole = False
         self.moving = False
         self._items = {}
         self._fifo = deque()
@@ -190,6 +204,7 @@ class Playout:
             self.received, self.late, self.duplicate, self.released, self.skipped,
             self.repeated, self.interpolated, self.stretched, self.reanchors,
             self.implausible, self.gap_ns, self._spread(), self.added_ns_sum, len(self._items),
+            self.gaps, self.gap_max_ns,
         )  # fmt: skip
 
     @cython.ccall
@@ -270,6 +285,23 @@ class Playout:
             True if there is an output and it changed (a new position); False while
             holding, or before the first message.
         """
+        moved: bool = self._advance(t_ns)
+        if self.gap_ns > 0:
+            # a run of holds (a hole may follow a hole at once) is one gap
+            self._run_ns += self.params.period_ns
+            if self._run_ns >= self.params.reanchor_gap_ns:
+                if not self._run_counted:
+                    self.gaps += 1
+                    self._run_counted = True
+                if self._run_ns > self.gap_max_ns:
+                    self.gap_max_ns = self._run_ns
+        else:
+            self._run_ns = 0
+            self._run_counted = False
+        return moved
+
+    @cython.ccall
+    def _advance(self, t_ns: Int) -> bool:
         if not self.started:
             return False
         p = self.params
@@ -318,25 +350,143 @@ class Playout:
             self.stretched += 1
         offset: float = self.offset_ns + step
         pos: float = (t_ns - offset) / period
-        if pos > self.newest:  # nothing to play beyond the newest message: hold there
+        if self.hole:
+            if pos < self._next_held():  # still in the hole: the output waits
+                self.offset_ns = offset
+                return self._hold()
+            self.hole = False
+            self.gap_ns = 0
+        elif pos > self.newest:  # nothing to play beyond the newest message: hold there
             pos = self.newest if self.newest > self.position else self.position
-            offset = t_ns - pos * period
             if self.gap_ns == 0:  # the statistics still describe the delay before the hold
                 self.headroom_ns = self._rank(p.quantile) - self._rank(0.5) + p.margin_ns
+                self.hold_offset_ns = self.offset_ns
+            offset = t_ns - pos * period
             self.gap_ns += p.period_ns
         elif self.gap_ns > 0 and self._items:  # messages resumed after a hold
             if self.gap_ns >= p.reanchor_gap_ns:
-                # Re-anchor on the first message after the gap, with the headroom of the
-                # delay before it, and forget the statistics of that delay.
-                self.reanchors += 1
-                offset = self._restart_statistics(t_ns) + self.headroom_ns
-                self.moving = False
-                pos = (t_ns - offset) / period
+                if self._held_min_transit() <= self.hold_offset_ns:
+                    # Some of them are on time on the timeline of before the hold: the
+                    # delay did not change, messages were lost or held up behind one
+                    # (in-order delivery). Resume that timeline, statistics kept; what
+                    # its position has passed is skipped.
+                    offset = self.hold_offset_ns
+                    pos = (t_ns - offset) / period
+                    self.moving = False
+                elif self._arrived_together():
+                    # All late, but they came together, as an ordered transport releases
+                    # what waited behind a late message (head-of-line blocking): the delay
+                    # did not change. Play on from the hold (nothing skipped); their
+                    # transits are in the statistics, so the target makes room for them.
+                    pass
+                else:
+                    # Every one of them is late on it: the delay went up. Re-anchor on
+                    # the first message after the gap, with the headroom of the delay
+                    # before it, and forget the statistics of that delay.
+                    self.reanchors += 1
+                    offset = self._restart_statistics(t_ns) + self.headroom_ns
+                    self.moving = False
+                    pos = (t_ns - offset) / period
             self.gap_ns = 0
         self.offset_ns = offset
         if pos < self.position:  # waiting out a re-anchor's headroom
             pos = self.position
+        if self.gap_ns == 0 and self._hole_ahead(pos):
+            self.hole = True
+            self.headroom_ns = self._rank(p.quantile) - self._rank(0.5) + p.margin_ns
+            self.hold_offset_ns = offset
+            return self._hold()
         return self._move(pos, t_ns)
+
+    @cython.ccall
+    def _hold(self) -> bool:
+        """A period of a hole's hold: the output stays, the gap grows."""
+        self.gap_ns += self.params.period_ns
+        self.repeated += 1
+        return False
+
+    @cython.ccall
+    def _next_held(self) -> float:
+        """The lowest seq held beyond the output (inf if none)."""
+        seq: Int = self.lower_seq + 1
+        while seq <= self.newest:
+            if seq in self._items:
+                return seq
+            seq += 1
+        return math.inf
+
+    @cython.ccall
+    def forgive(self) -> None:
+        """This period's hold is the receiver's own stall, not a gap.
+
+        A station whose loop ran late (its process was stopped, or not scheduled) catches
+        its periods up back to back, while its transport hands over what arrived
+        meanwhile: a hold then says nothing about the link. The hold does not count
+        toward a gap (the playout plays on from it when the messages are there).
+        """
+        if self.gap_ns >= self.params.period_ns:
+            self.gap_ns -= self.params.period_ns
+            if self._run_ns >= self.params.period_ns:
+                self._run_ns -= self.params.period_ns
+
+    @cython.ccall
+    def playable(self) -> bool:
+        """Whether the output can move on.
+
+        The next message, or one a blend bridges to, is held: not a lone message between
+        two runs of missing ones (the slave stays stopped through it).
+        """
+        if self.gap_ns > 0:
+            return False
+        if not self._items or self.scan in self._items:
+            return True
+        return self._next_held() - self.lower_seq <= self.params.bridge
+
+    @cython.ccall
+    def _hole_ahead(self, pos: float) -> bool:
+        """Whether ``pos`` lies in a run of missing messages too long to bridge.
+
+        A blend bridges a few missing messages (at most ``bridge``); across a longer run it
+        would play a made-up stream, so the output waits at the message before the run
+        until the position reaches the one after it (a gap, the offset unchanged).
+        """
+        if self.lower_seq < 0 or pos <= self.lower_seq or self.scan in self._items:
+            return False
+        nxt: float = self._next_held()
+        return nxt - self.lower_seq > self.params.bridge and pos < nxt
+
+    @cython.ccall
+    def _arrived_together(self) -> bool:
+        """Whether the messages held now arrived as a burst.
+
+        At least half as many as a gap's worth (``bridge / 2``, two at least: a loop that ran
+        late also receives two at once), within half the time their sender took to send
+        them.
+        """
+        if len(self._items) < max(2, self.params.bridge // 2):
+            return False
+        first_seq: float = math.inf
+        last_seq: float = -math.inf
+        first_t: float = math.inf
+        last_t: float = -math.inf
+        for seq in self._items:
+            t: float = self._items[seq][1]
+            first_seq = min(first_seq, seq)
+            last_seq = max(last_seq, seq)
+            first_t = min(first_t, t)
+            last_t = max(last_t, t)
+        return last_t - first_t < 0.5 * (last_seq - first_seq) * self.params.period_ns
+
+    @cython.ccall
+    def _held_min_transit(self) -> float:
+        """The smallest relative transit of the messages held now [ns]."""
+        period: float = self.params.period_ns
+        first: float = math.inf
+        for seq in self._items:
+            d: float = self._items[seq][1] - seq * period
+            if d < first:
+                first = d
+        return first
 
     @cython.ccall
     def _restart_statistics(self, t_ns: Int) -> float:

@@ -16,10 +16,10 @@ device's joint state:
 3. :func:`slave_step`: the generic slave law
    ``tau_ref = tau + kp (q_ref - q) + kd (dq_ref - dq)`` with the slave DOB (Lemma 1,
    eq. 10) when the command asks for it, then the torque limit. The feed-forward
-   ``tau`` is scaled by how far the playout moved (0 while it holds: the slave coasts on
-   the last command's references and gains). A watchdog holds the position (PD on where
-   the joints would coast to, DOB on) when no new command was applied for
-   ``watchdog_s``, and resumes when commands come back;
+   ``tau`` is scaled by how far the playout moved (at most ``1 + max_rate``; 0 while it
+   holds, except in contact). A gap of the command playout switches to the stop law (a
+   controlled stop within ``gap_reach_m``, DOB on) and its end to a re-engagement without
+   a jump; the watchdog's hold after ``watchdog_s`` keeps the stop's point;
 4. the feedback (joint state, with the echo of the applied command, which lets the master
    measure round trips without clock sync) and the state to log.
 """
@@ -46,9 +46,12 @@ from common.control.force import (
 )
 from common.messages import (
     COMMAND_FLAG_SLAVE_RFOB,
+    COMMAND_FLAG_STATE_REF,
     COMMAND_FLAG_TDPA,
     COMMAND_FLAG_WAVE,
     DIRECTION_M2S,
+    FEEDBACK_FLAG_GAP_STOP,
+    FEEDBACK_FLAG_REENGAGING,
     FEEDBACK_FLAG_TORQUE_LIMITED,
     FEEDBACK_FLAG_WATCHDOG_HOLD,
     NO_SEQ,
@@ -59,10 +62,24 @@ from common.messages import (
 )
 from common.model.devices import NAN_JACOBIAN, DeviceReading
 from common.records import ZERO, Int, Pair
-from common.station.playout import MALFORMED, Playout, PlayoutParams, count_reason
+from common.station.playout import (
+    MALFORMED,
+    OWN_STALL_NS,
+    Playout,
+    PlayoutParams,
+    count_reason,
+)
 
 # Without a valid command for this many watchdog periods, the transit baseline resets. [-]
 REBASELINE_WATCHDOGS = 10
+# A STATE_REF command's state is tracked at full gain for this many reengage_s, then the
+# gain fades out over one more: the slave is on it, velocity included, when it lets go. [-]
+CATCH_HOLD = 4.0
+# The torque hands over from the stop law to the command law in 1/this of reengage_s,
+# and from the command law to the stop law as fast. [-]
+TORQUE_HANDOVER = 4.0
+# SlaveGapState.stop_ns once the stop law has the torque. [ns]
+STOP_HANDED_OVER_NS = 1 << 62
 # Velocity references beyond this are out of range. [rad/s]
 MAX_COMMAND_SPEED_RAD_S = 100.0
 
@@ -83,6 +100,10 @@ class SlaveParams:
     max_command_torque_nm: float
     max_command_angle_rad: float
     max_hold_reach_rad: float  # bound of the watchdog hold's coasting reach [rad]
+    gap_ns: Int  # a hold of the command playout at least this long is a gap: stop [ns]
+    gap_reach_m: float  # bound of the stop's handle travel [m]
+    reengage_ns: Int  # blend from the stop law to the command law over this long [ns]
+    max_rate: float  # the playout's time-stretch rate: bound of the feed-forward scale [-]
     playout: PlayoutParams  # of the commands
     model: Any  # the slave's model (common.model.robots.Robot) for the force observer
     rfob_pole: float  # exp(-g_r Ts) of the reaction force observer's low-pass [-]
@@ -115,6 +136,24 @@ class SlaveCoreState:
     playout: Playout  # the command playout (mutable, owned by this state)
     play_epoch: Int  # master epoch of the playout's timeline (0: none yet)
     force: SlaveForceState  # force estimate and wave / TDPA port
+    gap: SlaveGapState  # the stop during a gap and the re-engagement after it
+
+
+@cython.dataclasses.dataclass
+class SlaveGapState:
+    """The slave's stop law during a gap (or the watchdog's hold) and the blend after it."""
+
+    stopped: bool  # the stop law runs
+    q_stop: Pair  # where it brakes to [rad]
+    blend_ns: Int  # time since the re-engagement began (-1: not blending) [ns]
+    # the command's reference minus the slave's position when the re-engagement began
+    # (None: not known yet, set by the first command law) [rad]
+    ref_offset: Any
+    stop_ns: Int  # time since the stop began (the torque hands over to it) [ns]
+    tau_from: Pair  # the torque when the stop began [N m]
+    # the stop interrupted commands (a gap or a hold), not the start: the slave returns to
+    # the state the commands carry when it re-engages
+    after_commands: bool
 
 
 @cython.dataclasses.dataclass
@@ -166,6 +205,7 @@ def slave_init(params: SlaveParams, q0: Pair, epoch: int, dq0: Pair = ZERO) -> S
         playout=Playout(params.playout),
         play_epoch=0,
         force=slave_force_init((float(dq0[0]), float(dq0[1]))),
+        gap=SlaveGapState(True, q0, -1, None, STOP_HANDED_OVER_NS, ZERO, False),
     )
 
 
@@ -229,7 +269,7 @@ def _rejected(state: SlaveCoreState, reason: str) -> SlaveCoreState:
     return SlaveCoreState(
         s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns, s.holding,
         s.q_hold, s.rejected + 1, count_reason(s.reject_reasons, reason), s.transit_min_ns,
-        s.playout, s.play_epoch, s.force,
+        s.playout, s.play_epoch, s.force, s.gap,
     )  # fmt: skip
 
 
@@ -238,7 +278,7 @@ def _with_transit(state: SlaveCoreState, transit_min_ns: Int | None) -> SlaveCor
     return SlaveCoreState(
         s.k, s.epoch, s.dob, s.tau_prev, s.cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns, s.holding,
         s.q_hold, s.rejected, s.reject_reasons, transit_min_ns, s.playout, s.play_epoch,
-        s.force,
+        s.force, s.gap,
     )  # fmt: skip
 
 
@@ -312,7 +352,7 @@ def slave_apply(
     s = state
     return SlaveCoreState(
         s.k, s.epoch, s.dob, s.tau_prev, cmd, pos, rate, t_ns, s.holding, s.q_hold,
-        s.rejected, s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch, s.force,
+        s.rejected, s.reject_reasons, s.transit_min_ns, s.playout, s.play_epoch, s.force, s.gap,
     )  # fmt: skip
 
 
@@ -338,6 +378,40 @@ def _coast_end(params: SlaveParams, q: Pair, dq: Pair) -> tuple:
 
 
 @cython.ccall
+def _stop_point(params: SlaveParams, q: Pair, dq: Pair, jac: tuple) -> tuple:
+    """Where the stop law brakes the joints to from ``(q, dq)``: ``q + 2 dq / omega``.
+
+    The stop law is a critically damped PD (natural frequency ``omega``) with the DOB on:
+    from velocity ``dq`` toward ``q + 2 dq / omega`` it decelerates monotonically, without
+    overshoot, and comes to rest there. The handle's travel to that point (through the
+    Jacobian) is bounded by ``gap_reach_m`` (with no Jacobian, each joint by
+    ``max_hold_reach_rad``): a faster slave brakes harder.
+    """
+    kp, kd = params.hold_gains
+    # kp = J omega^2 and kd = 2 omega J: 2 / omega = kd / kp
+    reach = [0.0, 0.0]
+    for i in (0, 1):
+        reach[i] = dq[i] * kd[i] / kp[i] if kp[i] > 0.0 else 0.0
+    j11: float = jac[0]
+    j12: float = jac[1]
+    j21: float = jac[2]
+    j22: float = jac[3]
+    dx0: float = j11 * reach[0] + j12 * reach[1]
+    dx1: float = j21 * reach[0] + j22 * reach[1]
+    dist: float = math.hypot(dx0, dx1)
+    if math.isfinite(dist):
+        if dist > params.gap_reach_m:
+            g: float = params.gap_reach_m / dist
+            reach[0] *= g
+            reach[1] *= g
+    else:
+        lim: float = params.max_hold_reach_rad
+        reach[0] = _clip(reach[0], lim)
+        reach[1] = _clip(reach[1], lim)
+    return (float(q[0]) + reach[0], float(q[1]) + reach[1])
+
+
+@cython.ccall
 def slave_step(
     params: SlaveParams,
     state: SlaveCoreState,
@@ -348,6 +422,17 @@ def slave_step(
     f_sensor: Pair = ZERO,
 ) -> tuple:
     """The law at local time ``t_ns`` with the measured joint state.
+
+    The command law (the method's: feed-forward torque scaled by the playout's rate plus
+    the command's PD, or its wave / TDPA port, with the DOB) runs while commands play. A
+    gap of the command playout (a hold of at least ``gap_ns``) switches to the stop law:
+    the hold's critically damped PD toward :func:`_stop_point` with the full DOB, so the
+    slave brakes to rest within ``gap_reach_m`` instead of coasting, and holds a contact
+    where it is. The watchdog's hold (no command for ``watchdog_s``) keeps that point.
+    When commands play again, the reference the command law follows starts where the slave
+    is and joins the command's over ``reengage_ns`` while the torque hands over from the
+    stop law in a quarter of that: no jump in torque; a predictor's command state
+    (``COMMAND_FLAG_STATE_REF``) is tracked until the slave is back on it.
 
     Args:
         params: constants.
@@ -363,6 +448,7 @@ def slave_step(
         the feedback's echo fields.
     """
     fs: SlaveForceState = state.force
+    gs: SlaveGapState = state.gap
     dob_state, tau_hat = dob_step(params.dob, state.dob, state.tau_prev, dq)
     cmd = state.cmd
     since_ns = t_ns - state.cmd_received_ns
@@ -372,13 +458,32 @@ def slave_step(
         # No valid command for a long time (master gone, or a wrong baseline rejecting
         # everything): the next valid command sets a new transit-time baseline.
         transit_min = None
+    in_gap: bool = cmd is not None and state.playout.gap_ns >= params.gap_ns
+    stopped: bool = gs.stopped
+    q_stop = gs.q_stop
+    blend_ns: Int = gs.blend_ns
+    ref_offset = gs.ref_offset
+    stop_ns: Int = gs.stop_ns
+    tau_from = gs.tau_from
+    after_commands: bool = gs.after_commands
+    if (in_gap or not fresh) and not stopped:
+        stopped = True
+        after_commands = True
+        q_stop = _stop_point(params, q, dq, jac)
+        blend_ns = -1
+        stop_ns = 0
+        tau_from = state.tau_prev
+    elif fresh and not in_gap and stopped and state.playout.playable():
+        stopped = False
+        blend_ns = 0
+        ref_offset = None
     holding = state.holding
     q_hold = state.q_hold
     if fresh and holding:
         holding = False
     elif not fresh and not holding:
         holding = True
-        q_hold = _coast_end(params, q, dq)
+        q_hold = q_stop  # the stop's point: the hold goes on from there
     cflags: Int = 0 if cmd is None else cmd.flags
     # The environment's torque, estimated when the command asks for force reflection.
     tau_ext = ZERO
@@ -396,19 +501,72 @@ def slave_step(
     e_in, e_out, e_pc, observer = fs.e_in, fs.e_out, fs.e_pc, math.nan
     wave_v = ZERO
     flags = 0
+    # The stop law: PD to the stop point, full DOB (a contact is held where it is).
+    hk, hd = params.hold_gains
+    target = q_hold if holding else q_stop
+    tau_stop = (
+        hk[0] * (target[0] - q[0]) - hd[0] * dq[0] + tau_hat[0],
+        hk[1] * (target[1] - q[1]) - hd[1] * dq[1] + tau_hat[1],
+    )
+    if stop_ns < STOP_HANDED_OVER_NS:
+        # a stop that begins while the command law still pulls (re-engaging after an
+        # earlier gap) takes the torque over in the same time as a re-engagement (and a
+        # re-engagement that follows blends from that)
+        handover: float = TORQUE_HANDOVER * stop_ns / params.reengage_ns
+        if handover < 1.0:
+            tau_stop = (
+                tau_from[0] + handover * (tau_stop[0] - tau_from[0]),
+                tau_from[1] + handover * (tau_stop[1] - tau_from[1]),
+            )
+            stop_ns += round(params.dob.dt_s * 1e9)
+        else:
+            stop_ns = STOP_HANDED_OVER_NS
     if holding:
-        kp, kd = params.hold_gains
-        tau_ref = (
-            kp[0] * (q_hold[0] - q[0]) - kd[0] * dq[0],
-            kp[1] * (q_hold[1] - q[1]) - kd[1] * dq[1],
-        )
-        use_dob = True
+        tau_ref = tau_stop
         flags |= FEEDBACK_FLAG_WATCHDOG_HOLD
         echo = (NO_SEQ, 0, 0)
         pos = -1.0
+    elif stopped:
+        tau_ref = tau_stop
+        flags |= FEEDBACK_FLAG_GAP_STOP
+        # the command the playout holds at, not applied: the master sees the stop in the
+        # measurement it receives against the prediction for that command
+        echo = (cmd.seq, cmd.stamp_ns, cmd.epoch)
+        pos = state.cmd_pos
     else:
         tau, qr, dqr = cmd.tau_nm, cmd.q_ref_rad, cmd.dq_ref_rad_s
         kp, kd = cmd.kp_nm_per_rad, cmd.kd_nms_per_rad
+        # Re-engaging: the reference the command law follows starts where the slave is
+        # and moves with the command's, the offset fading out (smoothstep, lam 0 -> 1 over
+        # reengage_ns) while the torque blends from the stop law to the command law; a
+        # command that carries the slave's intended state (STATE_REF: the predictors') is
+        # tracked with the hold's PD, at full gain for CATCH_HOLD times as long, then
+        # faded out.
+        lam: float = 1.0
+        mix: float = 1.0  # weight of the command law against the stop law
+        catch: float = 0.0
+        if blend_ns >= 0:
+            if ref_offset is None:
+                ref_offset = (qr[0] - float(q[0]), qr[1] - float(q[1]))
+            t_re: float = params.reengage_ns
+            x: float = blend_ns / t_re
+            lam_dot: float = 0.0
+            if x < 1.0:
+                lam = x * x * (3.0 - 2.0 * x)
+                lam_dot = 6.0 * x * (1.0 - x) / (t_re * 1e-9)
+                # the torque hands over in the first quarter: no jump, and the slave
+                # starts moving with the reference at once
+                mix = min(1.0, TORQUE_HANDOVER * x)
+            if cflags & COMMAND_FLAG_STATE_REF and after_commands:
+                catch = 1.0 if x < CATCH_HOLD else CATCH_HOLD + 1.0 - x
+            if x < 1.0 or catch > 0.0:
+                g0: float = 1.0 - lam
+                qr = (qr[0] - g0 * ref_offset[0], qr[1] - g0 * ref_offset[1])
+                dqr = (dqr[0] + lam_dot * ref_offset[0], dqr[1] + lam_dot * ref_offset[1])
+                flags |= FEEDBACK_FLAG_REENGAGING
+                blend_ns += round(params.dob.dt_s * 1e9)
+            else:
+                blend_ns = -1
         # The feed-forward torque is a torque per command: scaled by the playout's rate,
         # the slave receives the impulse the master sent whatever the playout does.
         r: float = state.cmd_rate
@@ -456,25 +614,44 @@ def slave_step(
                 r * tau[0] + kp[0] * (qr[0] - q[0]) + kd[0] * (dqr[0] - dq[0]),
                 r * tau[1] + kp[1] * (qr[1] - q[1]) + kd[1] * (dqr[1] - dq[1]),
             )
-        use_dob = bool(cflags & (FLAG_SLAVE_DOB | COMMAND_FLAG_SLAVE_RFOB))
+        if catch > 0.0:
+            tau_ref = (
+                tau_ref[0] + catch * (hk[0] * (qr[0] - q[0]) + hd[0] * (dqr[0] - dq[0])),
+                tau_ref[1] + catch * (hk[1] * (qr[1] - q[1]) + hd[1] * (dqr[1] - dq[1])),
+            )
+        if cflags & COMMAND_FLAG_SLAVE_RFOB:
+            # RFOB mode compensates the model's terms only: the environment acts on the slave.
+            tau_ref = (tau_ref[0] + tau_hat[0] + tau_ext[0], tau_ref[1] + tau_hat[1] + tau_ext[1])
+        elif cflags & FLAG_SLAVE_DOB:
+            tau_ref = (tau_ref[0] + tau_hat[0], tau_ref[1] + tau_hat[1])
+        if mix < 1.0:
+            tau_ref = (
+                (1.0 - mix) * tau_stop[0] + mix * tau_ref[0],
+                (1.0 - mix) * tau_stop[1] + mix * tau_ref[1],
+            )
         echo = (cmd.seq, cmd.stamp_ns, cmd.epoch)
         pos = state.cmd_pos
-    if use_dob:
-        # RFOB mode compensates the model's terms only: the environment acts on the slave.
-        comp0: float = tau_hat[0] + tau_ext[0] if cflags & COMMAND_FLAG_SLAVE_RFOB else tau_hat[0]
-        comp1: float = tau_hat[1] + tau_ext[1] if cflags & COMMAND_FLAG_SLAVE_RFOB else tau_hat[1]
-        tau_ref = (tau_ref[0] + comp0, tau_ref[1] + comp1)
     lim = params.torque_limit_nm
     tau_out = (_clip(tau_ref[0], lim), _clip(tau_ref[1], lim))
     if tau_out != tau_ref:
         flags |= FEEDBACK_FLAG_TORQUE_LIMITED
     force = SlaveForceState(tau_ext, f_ext, (float(dq[0]), float(dq[1])), q_sd, port_on,
                             e_in, e_out, e_pc, observer, wave_v, wave_u)  # fmt: skip
+    gap = gs
+    if (
+        stopped != gs.stopped
+        or blend_ns != gs.blend_ns
+        or stop_ns != gs.stop_ns
+        or after_commands != gs.after_commands
+    ):
+        gap = SlaveGapState(
+            stopped, q_stop, blend_ns, ref_offset, stop_ns, tau_from, after_commands
+        )
     s = state
     new = SlaveCoreState(
         s.k + 1, s.epoch, dob_state, tau_out, cmd, s.cmd_pos, s.cmd_rate, s.cmd_received_ns,
         holding, q_hold, s.rejected, s.reject_reasons, transit_min, s.playout, s.play_epoch,
-        force,
+        force, gap,
     )  # fmt: skip
     return new, SlaveOutput(
         tau_out, tau_hat, echo[0], pos, echo[1], echo[2], flags, tau_ext, f_ext, wave_v, e_in,
@@ -527,11 +704,19 @@ def slave_period(
         if reason:
             state = _rejected(state, reason)
     before: float = playout.position
-    if playout.advance(t_ns):
+    moved: bool = playout.advance(t_ns)
+    if late_ns > OWN_STALL_NS and playout.gap_ns > 0:
+        playout.forgive()  # the receiver's own stall is not a gap
+    if moved:
         applied = blend_commands(playout.lower, playout.upper, playout.frac)
         rate: float = playout.position - before if before >= 0.0 else 1.0
+        if rate > 1.0 + params.max_rate:
+            # a jump over lost commands: their impulses are gone, not delivered at once
+            rate = 1.0 + params.max_rate
         state = slave_apply(state, applied, playout.position, rate, t_ns)
-    elif state.cmd_rate != 0.0:  # holding: the last command without its feed-forward
+    elif state.cmd_rate != 0.0 and not state.cmd.flags & COMMAND_FLAG_SLAVE_RFOB:
+        # holding: the last command without its feed-forward; a command in contact (force
+        # reflection) keeps its torque, so a press goes on until the stop law holds it
         state = _replace(state, cmd_rate=0.0)
     q, dq = reading.q_rad, reading.dq_rad_s
     seq = state.k

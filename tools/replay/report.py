@@ -82,6 +82,8 @@ def collect(
     config = config_of(logs)
     dt_s = config.run.dt_s if config is not None else 1e-3
     collector = an.TrackingCollector(dt_s, exact_limit=exact_limit or an.EXACT_LIMIT)
+    if config is not None:
+        collector.gap_threshold_ns = round(config.receiver.reanchor_gap_s * NS_PER_S)
     sim = any(lf.role == "sim" for lf in logs)
     delays = {"m2s": an.DelayAccumulator(), "s2m": an.DelayAccumulator()}
     relay: dict[str, dict[str, Any]] = {}  # created on the first RelayRecord (8 MB each)
@@ -164,6 +166,7 @@ def collect(
         elif isinstance(msg, PlayoutState):
             d = "m2s" if msg.direction == DIRECTION_M2S else "s2m"
             last_playout[d] = msg
+            collector.playout(d, msg.stamp_ns, msg.gap_ns)
             plot_playout[d].add((msg.stamp_ns, msg.offset_ns, msg.target_ns))
         elif isinstance(msg, RelayRecord):
             d = "m2s" if msg.direction == 0 else "s2m"
