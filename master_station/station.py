@@ -223,6 +223,7 @@ def run(args: Any, config: Config, delay_spec: str) -> int:
 
         station.run(step, device, n)
     finally:
+        station.stop_device(device)  # also when the loop never ran
         rejections = dict(state.reject_reasons) if state is not None else {}
         station.close(
             {

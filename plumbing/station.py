@@ -303,6 +303,7 @@ class Station:
         self.inbox: Any = None
         self.pub: zenoh.Publisher | None = None
         self._declared: list[Any] = []
+        self._device_stopped = False
         self.periods = 0  # periods run = messages sent and states handed to the recorder
         self.received = 0  # messages received and handed to the recorder
         self.tx_dropped = 0  # messages the sender thread could not send (link stuck)
@@ -348,11 +349,28 @@ class Station:
         self._declared.append(entity)
         return entity
 
+    def stop_device(self, device: Device) -> None:
+        """Zero torque on the device, then ``close()`` it if it has one; once per station.
+
+        The loop calls it however it ends; the station's own exit path calls it too (a
+        station that stopped before its loop ran still closes its device). A device that
+        fails here has nothing more to be told.
+        """
+        if self._device_stopped:
+            return
+        self._device_stopped = True
+        with contextlib.suppress(Exception):
+            device.apply((0.0, 0.0))
+        close = getattr(device, "close", None)
+        if close is not None:
+            with contextlib.suppress(Exception):
+                close()
+
     def run(self, step: PeriodStep, device: Device, n_max: int = -1) -> int:
         """The paced loop until ``n_max`` periods (-1: until stopped); returns periods run.
 
         However the loop ends (its periods, a signal, an error), the device is then given
-        zero torque once, if it takes it.
+        zero torque and closed (:meth:`stop_device`).
         """
         items = self.inbox.items
         write, rec_rx, rec_tx, rec_state = self.rec.write, self.ch_rx, self.ch_tx, self.ch_state
@@ -392,8 +410,7 @@ class Station:
                     break
                 t_ns, late = loop.wait()
         finally:
-            with contextlib.suppress(Exception):  # a failed device: nothing more to do
-                apply((0.0, 0.0))
+            self.stop_device(device)
             gc.unfreeze()
             sys.setswitchinterval(switch)
             sender.close()

@@ -136,6 +136,7 @@ def run(args: Any, config: Config) -> int:
         n_max = round(args.duration_s / config.run.dt_s) if args.duration_s > 0 else -1
         station.run(step, device, n_max)
     finally:
+        station.stop_device(device)  # also when the loop never ran
         reporter.close()
         rejections = dict(state.reject_reasons) if state is not None else {}
         station.close(

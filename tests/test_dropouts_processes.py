@@ -17,8 +17,8 @@ import pytest
 from test_faults import PAIR, master_args, relay_args, slave_args
 from test_stations import Proc, records, wait_for
 
-from common.messages import FEEDBACK_FLAG_GAP_STOP, keys
-from netem.probe import free_port
+from common.messages import FEEDBACK_FLAG_GAP_STOP, Feedback, keys
+from netem.probe import client_session, free_port
 
 K = keys(PAIR)
 STALL_S = 0.05
@@ -62,10 +62,21 @@ def test_a_stall_of_the_receivers_own_process_is_not_a_gap(tmp_path):
         master = Proc(master_args(ep, tmp_path / "master.mcap", 4, 2), tmp_path, "master")
         procs.append(master)
         assert wait_for(lambda: "slave present; running" in master.stderr(), 30), master.stderr()
-        time.sleep(1.5)  # into the motion: the playouts are primed and the slave follows
-        slave_stall = _stall(slave)
-        time.sleep(1.0)
-        master_stall = _stall(master)
+        with client_session(ep) as session:
+            applied = [-1]  # the command seq the slave's newest feedback says it applies
+
+            def on_feedback(sample) -> None:
+                applied[0] = max(applied[0], Feedback.decode(sample.payload.to_bytes()).cmd_seq)
+
+            sub = session.declare_subscriber(K.s2m_sent, on_feedback)
+            # the event: the slave has followed the commands for 1 s (its playout primed)
+            assert wait_for(lambda: applied[0] >= 1000, 30), applied
+            slave_stall = _stall(slave)
+            mark = applied[0]
+            # ... and for another second after its stall
+            assert wait_for(lambda: applied[0] >= mark + 1000, 30), (applied, mark)
+            master_stall = _stall(master)
+            sub.undeclare()
         assert master.proc.wait(timeout=60) == 0, master.stderr()
         for p in reversed(procs[:2]):
             assert p.stop() == 0, p.stderr()

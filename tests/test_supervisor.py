@@ -434,6 +434,9 @@ class TorqueLog:
     def apply(self, tau_nm) -> None:
         self.applied.append((float(tau_nm[0]), float(tau_nm[1])))
 
+    def close(self) -> None:
+        self.applied.append("closed")
+
 
 class Encoded:
     def encode(self) -> bytes:
@@ -484,4 +487,17 @@ def test_the_loop_ends_with_zero_torque(tmp_path, ending):
     finally:
         station.close()
     torques = {"periods": 5, "signal": 3, "error": 2}[ending]
-    assert device.applied == [(1.0, -2.0)] * torques + [(0.0, 0.0)]
+    assert device.applied == [(1.0, -2.0)] * torques + [(0.0, 0.0), "closed"]
+    station.stop_device(device)  # the station's exit path again: once is enough
+    assert device.applied[-2:] == [(0.0, 0.0), "closed"]
+    assert device.applied.count("closed") == 1
+
+
+def test_a_station_stopped_before_its_loop_still_stops_its_device(tmp_path):
+    station = shell(tmp_path)
+    device = TorqueLog()
+    try:
+        station.stop_device(device)  # what the stations' exit path does (connect failed)
+    finally:
+        station.close()
+    assert device.applied == [(0.0, 0.0), "closed"]

@@ -72,6 +72,10 @@ class Device(Protocol):
         """Command the motor torque until the next ``apply`` [N m]."""
         ...
 
+    # A driver may also have ``close()``: a station that ends (its run, a signal, an error,
+    # a failure to connect) applies zero torque, then calls it once
+    # (plumbing.station.Station.stop_device).
+
 
 class Disturbance(NamedTuple):
     """External joint torque on a device: constant plus sine (Lemma 1's test input)."""
