@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -301,3 +302,47 @@ def test_foxglove_layout_paths_exist():
             assert name in dict(spec_of(table[topic]).fields), value
             seen += 1
     assert seen >= 10
+
+
+def test_resim_ignores_forged_deliveries(sim_log, tmp_path):
+    """A message on the key that is not the one sent with its seq does not shorten a delay.
+
+    A copy of the log where, for every 50th command, a forgery with the same seq (other
+    torque) was delivered at the moment the real one was sent: the replayed traces are the
+    original's, byte for byte.
+    """
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from common.messages import Command
+
+    forged_path = tmp_path / "forged.mcap"
+    topics = keys("default")
+    with open(sim_log / "sim.mcap", "rb") as f, open(forged_path, "wb") as out:
+        reader = make_reader(f)
+        w = Writer(out)
+        w.start()
+        schemas, channels, delivered_id = {}, {}, None
+        for schema, channel, msg in reader.iter_messages(log_time_order=True):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                )
+                if channel.topic == topics.m2s_delivered:
+                    delivered_id = channels[channel.id]
+            if channel.topic == topics.m2s_sent and delivered_id is not None:
+                cmd = Command.decode(msg.data)
+                if cmd.seq % 50 == 0:
+                    forged = dataclasses.replace(cmd, tau_nm=(1.0, -1.0)).encode()
+                    w.add_message(delivered_id, msg.log_time, forged, msg.publish_time)
+            w.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+        for meta in reader.iter_metadata():
+            w.add_metadata(meta.name, meta.metadata)
+        w.finish()
+    clean, dirty = tmp_path / "clean", tmp_path / "dirty"
+    assert main(["resim", str(sim_log / "sim.mcap"), "--out", str(clean)]) == 0
+    assert main(["resim", str(forged_path), "--out", str(dirty)]) == 0
+    for d in ("m2s", "s2m"):
+        assert (dirty / f"trace_{d}.csv").read_text() == (clean / f"trace_{d}.csv").read_text()

@@ -56,7 +56,8 @@ def extract_traces(logs: Sequence[LogFile], pair: str | None = None) -> dict[str
     master_ticks, master_seq = [], []
     slave_ticks, slave_seq = [], []
     sent = {"m2s": [], "s2m": []}
-    arrivals = {"m2s": [], "s2m": []}
+    sent_bytes: dict[str, dict[int, bytes]] = {"m2s": {}, "s2m": {}}
+    delivered: dict[str, list] = {"m2s": [], "s2m": []}
     for lf, r in merged(logs):
         parts = r.topic.split("/")
         if len(parts) != 4 or parts[0] != "teleop" or (pair and parts[1] != pair):
@@ -78,10 +79,18 @@ def extract_traces(logs: Sequence[LogFile], pair: str | None = None) -> dict[str
             want_recv = ("slave", "sim") if d == "m2s" else ("master", "sim")
             if kind == "sent" and lf.role in want_send:
                 sent[d].append((msg.seq, r.log_time_ns))
+                sent_bytes[d][msg.seq] = bytes(r.data)
             elif kind == "delivered" and lf.role in want_recv:
-                arrivals[d].append((msg.seq, r.log_time_ns))
+                delivered[d].append((msg.seq, r.log_time_ns, bytes(r.data)))
     if not m_rows:
         raise UserError("no master state in the log: cannot re-simulate")
+    # A delivery counts when it is the message that was sent with its seq, byte for byte:
+    # whatever else arrived on the key (another publisher, a forgery reusing a seq) is not
+    # the run's traffic and must not shorten its delays.
+    arrivals = {
+        d: [(seq, t) for seq, t, data in delivered[d] if sent_bytes[d].get(seq) == data]
+        for d in ("m2s", "s2m")
+    }
     n = max(m_rows) + 1
     if sim:
         traces = {d: an.sim_delay_trace(sent[d], arrivals[d], n, dt_ns) for d in ("m2s", "s2m")}
