@@ -24,7 +24,8 @@ class ReplayDevice:
         role: ``"slave"`` (the only role a slave log has states for).
         log: The slave MCAP log to replay.
         pair: Its station pair.
-        torques: Where the applied torques go (a CSV path), or ``""`` for nowhere.
+        torques: Where the applied torques go (a CSV path), or ``""`` for nowhere;
+            ``close()`` writes them all and then a line ``closed``.
     """
 
     def __init__(self, config, role, log, pair="default", torques=""):
@@ -53,3 +54,9 @@ class ReplayDevice:
     def flush(self) -> None:
         with open(self.torques, "w") as f:
             f.writelines(f"{a!r},{b!r}\n" for a, b in self.applied)
+
+    def close(self) -> None:
+        self.flush()
+        if self.torques:
+            with open(self.torques, "a") as f:
+                f.write("closed\n")

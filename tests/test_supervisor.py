@@ -464,6 +464,44 @@ def shell(tmp_path: Path) -> Station:
     return station
 
 
+class FailingDevice(TorqueLog):
+    """A device whose ``apply`` (a driver's bus) or ``read`` (its model) fails at period 3."""
+
+    def __init__(self, fails: str) -> None:
+        super().__init__()
+        self.fails = fails
+        self.periods = 0
+
+    def read(self) -> DeviceReading:
+        if self.fails == "read" and self.periods == 2:
+            raise ValueError("the model failed: non-finite state")
+        return self.reading
+
+    def apply(self, tau_nm) -> None:
+        self.periods += 1
+        if self.fails == "apply" and self.periods == 3:
+            raise OSError("the bus is gone")
+        super().apply(tau_nm)
+
+
+@pytest.mark.parametrize("fails", ["apply", "read"])
+def test_a_failing_device_is_still_stopped_and_closed(tmp_path, fails):
+    station = shell(tmp_path)
+    device = FailingDevice(fails)
+
+    def step(t_ns, late_ns, arrivals, reading):
+        return (1.0, -2.0), Encoded(), Encoded(), Encoded()
+
+    try:
+        with pytest.raises(OSError if fails == "apply" else ValueError):
+            station.run(step, device, n_max=5)
+    finally:
+        station.close()
+    # two periods' torques; the failed apply (or the period whose reading failed) sent
+    # nothing; then zero torque and close, once
+    assert device.applied == [(1.0, -2.0)] * 2 + [(0.0, 0.0), "closed"]
+
+
 @pytest.mark.parametrize("ending", ["periods", "signal", "error"])
 def test_the_loop_ends_with_zero_torque(tmp_path, ending):
     station = shell(tmp_path)

@@ -72,9 +72,14 @@ class Device(Protocol):
         """Command the motor torque until the next ``apply`` [N m]."""
         ...
 
-    # A driver may also have ``close()``: a station that ends (its run, a signal, an error,
-    # a failure to connect) applies zero torque, then calls it once
-    # (plumbing.station.Station.stop_device).
+    def close(self) -> None:
+        """The run is over: release the hardware (brakes on, bus closed).
+
+        A station that ends (its run, a signal, an error, a failure to connect) applies
+        zero torque, then calls this once (``plumbing.station.Station.stop_device``); a
+        driver without it is still given the zero torque.
+        """
+        ...
 
 
 class Disturbance(NamedTuple):
@@ -193,6 +198,9 @@ class SimulatedDevice:
             self.q0, self.q1, self.dq0, self.dq1, t0, t1, self.f0, self.f1, self.dt_s
         )
         self.k += 1
+
+    def close(self) -> None:
+        """A simulated robot holds nothing to release."""
 
 
 @cython.cclass
