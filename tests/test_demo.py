@@ -8,10 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.config import resolve
-from common.messages import PlayoutState
+from common.messages import MasterState, PlayoutState, SlaveState
 from common.sim import run as sim_run
 from common.summary import summarize
 from netem.probe import free_port
@@ -52,8 +53,16 @@ def test_demo_tracks_like_the_simulator(tmp_path):
     mt = summary["master_timing"]
     assert mt["periods"] == mt["commands"] == round(sim["sim_duration_s"] * 1e3)
     assert summary["messages"]["m2s"]["sent"] == mt["periods"]
-    for role in ("master", "slave"):
-        assert 0.0 <= summary["loop_within_tolerance_fraction"][role] <= 1.0
+    # the loops' figures are their logged periods': each state's stamp is its period's
+    # actual start, so the intervals between stamps are the period errors the loop measured
+    for role, state_type in (("master", MasterState), ("slave", SlaveState)):
+        topic = f"teleop/default/{role}/state"
+        stamps = [
+            state_type.decode(r.data).stamp_ns for r in iter_records(out / f"{role}.mcap", [topic])
+        ]
+        err = np.abs(np.diff(np.asarray(stamps, dtype=np.int64)) - 1_000_000)
+        from_log = float(np.mean(err <= 500_000))
+        assert abs(summary["loop_within_tolerance_fraction"][role] - from_log) < 0.01, role
 
 
 def reanchor_gaps_s(log: Path, topic: str) -> list[float]:

@@ -257,10 +257,14 @@ def test_deadline_loop_timing():
 
     loop = DeadlineLoop(1_000_000)
     loop.start()
-    for _ in range(300):
+    for k in range(300):
+        if k == 150:
+            time.sleep(0.01)  # the fault: one period overruns by 10 ms
         loop.wait()
     s = loop.summary()
     assert s["periods"] == 301
     assert s["intervals"] == 300
-    assert 0.0 <= s["within_tolerance_fraction"] <= 1.0
+    # the overrun shows, wherever the rest of the periods fell on this host
+    assert s["max_abs_error_s"] >= 0.009
+    assert s["within_tolerance_fraction"] <= 299 / 300
     assert np.isfinite(s["p99_abs_error_s"])
