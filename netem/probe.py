@@ -109,6 +109,33 @@ def client_session(endpoint: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
+def probe_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A probe's publisher: express, and BLOCK, as the stations' are.
+
+    Zenoh's default (DROP) gives up on a put after 1 ms while the session's TX thread is
+    starved: on a loaded 2-core host 2-9 of 3000 probes never reached the relay, which is
+    the probe's own loss, not the relay's.
+    """
+    return session.declare_publisher(
+        key, express=True, congestion_control=zenoh.CongestionControl.BLOCK
+    )
+
+
+def wait_matched(*pubs: zenoh.Publisher, timeout_s: float = 10.0) -> bool:
+    """Wait until every publisher has a matching subscriber (the relay's ``.../sent``).
+
+    A relay accepts clients before its subscribers are known to them; a put before that has
+    no route and is dropped. A receiver declared on the same session before the publishers
+    is known to the relay by then (one link, declarations in order).
+    """
+    t_end = time.monotonic() + timeout_s
+    while not all(p.matching_status.matching for p in pubs):
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(0.002)
+    return True
+
+
 class Receiver:
     """Collects (seq, send_ns, recv_ns) of probe messages on one key."""
 

@@ -26,6 +26,7 @@ from test_stations import Proc, held, records, wait_for, watchdog_onset
 
 from common.messages import keys
 from netem.probe import free_port
+from netem.relay import DEFAULT_MAX_RATE_HZ
 from plumbing.logread import decode_record, iter_records, read_metadata
 from plumbing.zenoh_io import LEASE_MS
 
@@ -37,6 +38,7 @@ SETS = [f"safety.watchdog_s={WATCHDOG_S}"]
 RT = ["--rt-priority", "10"]
 NS = 1_000_000_000
 WATCHDOG_NS = round(WATCHDOG_S * NS)
+LIMIT_HZ = DEFAULT_MAX_RATE_HZ  # the relay's rate limit per stream [1/s]
 LEASE_NS = LEASE_MS * 1_000_000
 
 
@@ -572,6 +574,13 @@ def run_flood(out: Path, rate_hz: int = 10_000, flood_s: float = 3.0) -> dict:
     slave_out = slave.out_path.read_text()
     relay_out = relay.out_path.read_text()
     shed = [int(x) for x in re.findall(r"m2s: in=\d+ .*? shed=(\d+)", relay_out)]
+    # what the relay admitted on the command stream while the flood lasted (recorded on
+    # arrival; shed messages are not recorded)
+    admitted = [
+        r.log_time_ns
+        for r in iter_records(out / "relay.mcap", [K.m2s_sent])
+        if t0 <= r.log_time_ns <= t1
+    ]
     shed_events = [text for _, text in events(out / "relay.mcap") if text.startswith("shed")]
     epoch = int(read_metadata(out / "master.mcap")["station"]["epoch"])
     rx = [c for _, c in records(out / "slave.mcap", K.m2s_delivered)]
@@ -581,6 +590,7 @@ def run_flood(out: Path, rate_hz: int = 10_000, flood_s: float = 3.0) -> dict:
     fb = [f for _, f in records(out / "slave.mcap", K.s2m_sent)]
     res = {
         "relay_shed_m2s": shed[0],
+        "relay_admitted_m2s_during_flood_hz": len(admitted) / ((t1 - t0) / NS),
         "relay_shed_events": len(shed_events),
         "master_commands_passed_during_flood": len(in_flood),
         "master_commands_passed_per_ms": len(in_flood) / ((t1 - t0) / 1e6),
@@ -610,9 +620,16 @@ def test_command_flood(tmp_path):
     print(f"flood: {res}")
     print(run["output"])
     assert res["flood_messages"] == res["flood_messages_planned"]  # the rogue sent them all
-    # 30 000 in 3 s against a 3 kHz limit per stream: most of the flood is shed, reported
-    # once a second while it sheds
-    assert res["relay_shed_m2s"] > 10_000
+    # 30 000 in 3 s against a 3 kHz limit per stream. How many of them reach the relay
+    # depends on the host (the rogue's zenoh drops what its TX queue cannot take: 13 000
+    # on a loaded CI host); what must hold is the relay's part: the flood arrived above the
+    # limit, the stream was held near the limit and the rest shed, reported once a second.
+    flood_s = res["flood_messages"] / res["flood_rate_hz"]
+    admitted_hz = res["relay_admitted_m2s_during_flood_hz"]
+    arrived_hz = admitted_hz + res["relay_shed_m2s"] / flood_s
+    assert arrived_hz > 1.5 * LIMIT_HZ, f"the flood never exceeded the limit: {res}"
+    assert admitted_hz < 1.15 * LIMIT_HZ, res
+    assert res["relay_shed_m2s"] > 0.8 * (arrived_hz - LIMIT_HZ) * flood_s, res
     assert res["relay_shed_events"] >= 2
     # random shedding: no run of the master's commands shed long enough for the watchdog
     # (counted in commands, one per master period, not in time)

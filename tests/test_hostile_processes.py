@@ -477,7 +477,8 @@ def test_hostile_flood_on_both_keys(tmp_path):
     assert sum(got.values()) == total
     assert hostile_s - 5 <= total <= hostile_s + 2
     assert total - 2 <= run["last_state"].rejected_total <= total
-    assert all(got.get(r, 0) >= n - 5 for r, n in expect_slave.items())
+    short = {r: (got.get(r, 0), n) for r, n in expect_slave.items() if got.get(r, 0) < n - 5}
+    assert not short, f"rejections (counted, expected) short by more than 5: {short}"
     assert got.get("malformed", 0) > 0
     assert len(got) >= 7, got  # every reason showed up
     assert res["slave_applied_epochs_only_master"]

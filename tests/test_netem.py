@@ -17,7 +17,16 @@ import zenoh
 
 from common.channel.spec import parse_delay_spec
 from common.errors import UserError
-from netem.probe import PROBE, Receiver, client_session, free_port, paced_publish, relay
+from netem.probe import (
+    PROBE,
+    Receiver,
+    client_session,
+    free_port,
+    paced_publish,
+    probe_publisher,
+    relay,
+    wait_matched,
+)
 from netem.relay import ACK_KEY, ADMIN_KEY, Relay, main, validate_endpoint
 from plumbing.logread import decode_record, iter_records, read_metadata
 
@@ -54,11 +63,10 @@ def run_end_to_end(spec: str, n: int = 3000, timeout_s: float = 5.0):
     with relay(["--listen", ep, "--delay", spec, "--seed", "1"]) as r:
         with client_session(ep) as s:
             rx = Receiver(s, "teleop/t1/m2s/delivered")
-            pub = s.declare_publisher("teleop/t1/m2s/sent", express=True)
-            time.sleep(0.2)
+            pub = probe_publisher(s, "teleop/t1/m2s/sent")
+            assert wait_matched(pub)
             paced_publish([pub], n, 1000.0)
-            assert wait_until(lambda: len(rx.got) >= n, timeout_s)
-            time.sleep(0.05)
+            assert wait_until(lambda: len(rx.got) >= n, timeout_s), f"{len(rx.got)} of {n}"
         rc = r.stop()
     assert rc == 0
     return rx, r.stdout
@@ -115,16 +123,20 @@ def test_both_directions_two_pairs_and_payload_unchanged(tmp_path):
             for p in ("a", "b")
             for d in ("m2s", "s2m")
         ]
+        pubs = {
+            f"teleop/{p}/{d}/sent": probe_publisher(s, f"teleop/{p}/{d}/sent")
+            for p in ("a", "b")
+            for d in ("m2s", "s2m")
+        }
+        assert wait_matched(*pubs.values())  # the relay's subscribers (no local one yet)
         undelayed = []
         subs.append(s.declare_subscriber("teleop/a/m2s/sent", lambda x: undelayed.append(1)))
-        time.sleep(0.2)
         t_sent = {}
         for p in ("a", "b"):
             for d in ("m2s", "s2m"):
                 key = f"teleop/{p}/{d}/sent"
                 t_sent[key] = time.monotonic_ns()
-                s.put(
-                    key,
+                pubs[key].put(
                     bytes(range(256)) * 3,
                     attachment=b"att-" + key.encode(),
                     encoding=zenoh.Encoding.APPLICATION_CDR,
@@ -164,12 +176,12 @@ def test_pair_filter_ignores_other_pairs():
         with client_session(ep) as s:
             rx_x = Receiver(s, "teleop/x/m2s/delivered")
             rx_y = Receiver(s, "teleop/y/m2s/delivered")
-            time.sleep(0.2)
-            px = s.declare_publisher("teleop/x/m2s/sent")
-            py = s.declare_publisher("teleop/y/m2s/sent")
-            paced_publish([px, py], 50, 500.0)
+            px = probe_publisher(s, "teleop/x/m2s/sent")
+            py = probe_publisher(s, "teleop/y/m2s/sent")
+            assert wait_matched(px)
+            # y before x in every step: a forwarded y would be released before its x
+            paced_publish([py, px], 50, 500.0)
             assert wait_until(lambda: len(rx_x.got) == 50, 3.0)
-            time.sleep(0.1)
             assert rx_y.got == []
         r.stop()
     assert field(summary_line(r.stdout, "m2s"), "in") == 50
@@ -189,8 +201,8 @@ def run_profile_change(record: Path, n: int = 1000, at: int = 500) -> dict:
     args = ["--listen", ep, "--delay", "constant:0.05", "--record", str(record)]
     with relay(args), client_session(ep) as s:
         rx = Receiver(s, "teleop/t1/m2s/delivered")
-        pub = s.declare_publisher("teleop/t1/m2s/sent", express=True)
-        time.sleep(0.2)
+        pub = probe_publisher(s, "teleop/t1/m2s/sent")
+        assert wait_matched(pub)
         marks = {}
 
         def change(k):
@@ -279,9 +291,10 @@ def test_set_cli_and_admin_put_with_ack():
         with client_session(ep) as s:
             acks = []
             s.declare_subscriber(ACK_KEY, lambda x: acks.append(json.loads(x.payload.to_string())))
-            time.sleep(0.2)
-            s.put(ADMIN_KEY, json.dumps({"direction": "s2m", "spec": "uniform:0.01,0.02"}))
-            s.put(ADMIN_KEY, json.dumps({"direction": "sideways", "spec": "constant:0"}))
+            admin = s.declare_publisher(ADMIN_KEY)
+            assert wait_matched(admin)
+            admin.put(json.dumps({"direction": "s2m", "spec": "uniform:0.01,0.02"}))
+            admin.put(json.dumps({"direction": "sideways", "spec": "constant:0"}))
             assert wait_until(lambda: len(acks) >= 2, 3.0)
             status = json.loads(next(iter(s.get(ADMIN_KEY, timeout=2.0))).ok.payload.to_string())
         r.stop()
@@ -306,8 +319,8 @@ def test_record_mcap_and_sigterm_summary(tmp_path):
     with relay(["--listen", ep, "--delay", "gaussian:0.05,0.005", "--record", str(path)]) as r:
         with client_session(ep) as s:
             rx = Receiver(s, "teleop/p1/s2m/delivered")
-            pub = s.declare_publisher("teleop/p1/s2m/sent")
-            time.sleep(0.2)
+            pub = probe_publisher(s, "teleop/p1/s2m/sent")
+            assert wait_matched(pub)
             paced_publish([pub], n, 1000.0)
             list(s.get(ADMIN_KEY, payload=json.dumps({"spec": "constant:0.01"}), timeout=2.0))
             assert wait_until(lambda: len(rx.got) >= n, 3.0)
@@ -359,11 +372,11 @@ def run_slow_consumer(n: int = 2000) -> dict:
         with client_session(ep) as fast, client_session(ep) as slow:
             rx = Receiver(fast, "teleop/a/m2s/delivered")
             rx_slow = Receiver(slow, "teleop/b/m2s/delivered", sleep_s=0.02)
-            pa = fast.declare_publisher("teleop/a/m2s/sent", express=True)
-            pb = fast.declare_publisher("teleop/b/m2s/sent", express=True)
-            time.sleep(0.2)
+            pa = probe_publisher(fast, "teleop/a/m2s/sent")
+            pb = probe_publisher(fast, "teleop/b/m2s/sent")
+            assert wait_matched(pa, pb)
             paced_publish([pa, pb], n, 1000.0)
-            assert wait_until(lambda: len(rx.got) >= n, 3.0)
+            assert wait_until(lambda: len(rx.got) >= n, 3.0), f"{len(rx.got)} of {n}"
             slow_then = len(rx_slow.got)
             status = json.loads(next(iter(fast.get(ADMIN_KEY, timeout=2.0))).ok.payload.to_string())
             assert r.proc.poll() is None

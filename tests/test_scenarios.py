@@ -36,7 +36,16 @@ from common.channel.spec import (
 )
 from common.errors import UserError
 from common.messages import RelayRecord
-from netem.probe import PROBE, Receiver, client_session, free_port, paced_publish, relay
+from netem.probe import (
+    PROBE,
+    Receiver,
+    client_session,
+    free_port,
+    paced_publish,
+    probe_publisher,
+    relay,
+    wait_matched,
+)
 from plumbing.files import load_profiles
 from plumbing.logread import iter_records
 from tools.replay.cli import main as replay_main
@@ -186,8 +195,8 @@ def test_relay_scenario_step_matches_the_simulator(tmp_path):
     with relay(["--listen", ep, "--scenario", str(STEP), "--record", str(record)]) as r:
         with client_session(ep) as s:
             rx = Receiver(s, "teleop/default/m2s/delivered")
-            pub = s.declare_publisher("teleop/default/m2s/sent", express=True)
-            time.sleep(0.3)
+            pub = probe_publisher(s, "teleop/default/m2s/sent")
+            assert wait_matched(pub)
             paced_publish([pub], n, 200.0)
             t_end = time.monotonic() + 5.0
             while len(rx.got) < n and time.monotonic() < t_end:
