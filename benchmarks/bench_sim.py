@@ -16,7 +16,8 @@ import time
 
 from common.accel import build_mode
 from common.channel.spec import parse_profile_argument
-from common.config import METHODS, resolve
+from common.config import resolve
+from common.control.methods import method_names
 from common.sim import run
 from plumbing.recorder import Recorder, SimSink
 
@@ -25,7 +26,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--duration-s", type=float, default=10.0)
     p.add_argument("--robots", default="pantograph,scara")
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--methods", default=",".join(method_names()))
     p.add_argument("--repeat", type=int, default=2, help="best of N")
     args = p.parse_args()
     m2s, s2m = parse_profile_argument("gaussian:0.5,0.025")

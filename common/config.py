@@ -16,13 +16,14 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from common.control.controllers import METHODS
+from common.control.methods import DEFAULT_METHOD
+from common.control.methods import method as method_record
 from common.errors import UserError
 
 ROBOTS = ("pantograph", "scara")
 REFERENCES = ("five", "circle", "step", "press")
 ENVIRONMENTS = ("free", "wall", "soft")
-__all__ = ["ENVIRONMENTS", "METHODS", "REFERENCES", "ROBOTS", "Config", "resolve"]
+__all__ = ["ENVIRONMENTS", "REFERENCES", "ROBOTS", "Config", "resolve"]
 
 
 def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
@@ -40,8 +41,8 @@ class RunConfig:
 
     # "pantograph" (the paper's experiment) or "scara" (its simulations).
     robot: str = "pantograph"
-    # Controller name, see common.control.controllers.METHODS.
-    method: str = "smo"
+    # Controller name, one of common.control.methods.REGISTRY.
+    method: str = DEFAULT_METHOD
     # Operator reference: "five" (paper Fig. 8), "circle", "step" or "press" (contact).
     reference: str = "five"
     # Seed of every random stream (channel delays, loss, duplication). [-]
@@ -54,8 +55,7 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
             raise UserError(f"unknown robot '{self.robot}' (choose from {', '.join(ROBOTS)})")
-        if self.method not in METHODS:
-            raise UserError(f"unknown method '{self.method}' (choose from {', '.join(METHODS)})")
+        method_record(self.method)  # a registered name (UserError otherwise)
         if self.reference not in REFERENCES:
             raise UserError(
                 f"unknown reference '{self.reference}' (choose from {', '.join(REFERENCES)})"

@@ -32,6 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from common.control.methods import PASSIVITY_CHANNEL, PASSIVITY_OBSERVERS, method_names
+from common.control.methods import method as method_record
+
 # A run whose delay-aligned error ever exceeds this is called unstable. [rad]
 STABLE_MAX_ERROR_RAD = 0.2
 # ... or whose final delay-aligned error exceeds this. [rad]
@@ -390,11 +393,12 @@ def force_metrics(
         "rfob_error_rms_n": _rms(np.asarray(hat_err)),
         "passivity_min_j": math.nan,
     }
-    if method == "tdpa":
+    passivity = method_record(method).passivity if method in method_names() else ""
+    if passivity == PASSIVITY_OBSERVERS:
         both = np.concatenate([passivity_m[np.isfinite(passivity_m)],
                                passivity_s[np.isfinite(passivity_s)]])  # fmt: skip
         out["passivity_min_j"] = float(both.min()) if both.size else math.nan
-    elif method == "wave":
+    elif passivity == PASSIVITY_CHANNEL:
         n = min(len(passivity_m), len(passivity_s))
         stored = passivity_m[:n] - np.nan_to_num(passivity_s[:n])
         out["passivity_min_j"] = float(np.nanmin(stored)) if n else math.nan

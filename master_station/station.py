@@ -37,7 +37,8 @@ import zenoh
 
 from common.channel.models import DEFAULT_SPEC, delay_upper_bound_s
 from common.channel.spec import format_spec
-from common.config import METHODS, Config, to_dict
+from common.config import Config, to_dict
+from common.control.methods import method_names
 from common.messages import Command, Feedback, MasterState, PlayoutState, keys, validate_pair
 from common.metrics import playout_summary
 from common.station.build import (
@@ -67,7 +68,7 @@ NAME = "teleop-master"
 def build_parser() -> UserErrorParser:
     """Parser of ``teleop-master``."""
     p = station_parser(NAME, "Master station (Zenoh client).")
-    p.add_argument("--method", choices=METHODS, help="controller (default: config, smo)")
+    p.add_argument("--method", choices=method_names(), help="controller (default: config, smo)")
     p.add_argument(
         "--delay",
         default=DEFAULT_SPEC,

@@ -124,3 +124,30 @@ def test_stations_load_no_relay_module(station):
     loaded = _loaded(station, "--record", "/nonexistent/x.mcap", "--connect", "nonsense")
     assert not {m for m in loaded if m.split(".")[0] == "netem"}
     assert "plumbing.station" in loaded
+
+
+# Where a method's name may be written: its registry record, and the implementation that
+# still dispatches the built-in methods by name.
+METHOD_NAME_HOMES = ("common/control/methods.py", "common/control/controllers.py")
+
+
+def _method_name_literals() -> list[str]:
+    from common.control.methods import method_names  # noqa: PLC0415
+
+    names = set(method_names())
+    sources = [p for pkg in (*PACKAGES, "benchmarks") for p in (ROOT / pkg).rglob("*.py")]
+    found = []
+    for path in sources:
+        rel = path.relative_to(ROOT).as_posix()
+        if rel in METHOD_NAME_HOMES:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and node.value in names:
+                found.append(f"{rel}:{node.lineno}: {node.value!r}")
+    return found
+
+
+def test_no_method_name_outside_the_registry_and_the_controllers():
+    # a property of a method (reflects force, its passivity figure, needs the slave's
+    # model) is a field of its registry record, read where it is needed
+    assert _method_name_literals() == []

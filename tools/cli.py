@@ -8,7 +8,7 @@ from typing import Any
 
 from common.channel.models import ChannelProfile
 from common.channel.spec import DIRECTIONS
-from common.control.controllers import shows_force
+from common.control.methods import shows_force
 from common.errors import UserError
 from common.metrics import FORCE_SUMMARY_KEYS, SUMMARY_KEYS
 from plumbing.files import load_profiles

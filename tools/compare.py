@@ -20,7 +20,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.config import METHODS, REFERENCES, ROBOTS
+from common.config import REFERENCES, ROBOTS
+from common.control.methods import force_methods, method_names
 from common.errors import UserError
 from common.metrics import SUMMARY_KEYS
 from plumbing.cliargs import UserErrorParser, guarded, nonneg_int, positive_int
@@ -34,8 +35,6 @@ CONTACT_COLUMNS = (
     "penetration_max_m", "contact_force_mean_n", "display_force_mean_n", "contact_losses",
     "contact_losses_late", "rfob_error_rms_n", "passivity_min_j", "stable",
 )  # fmt: skip
-#: The contact comparison's default methods (the force-reflecting ones).
-CONTACT_METHODS = ("pf", "wave", "tdpa", "smo-fr")
 # The markdown table: the metrics, not the run's duration and wall time.
 TABLE_COLUMNS = tuple(c for c in COLUMNS if c not in ("sim_duration_s", "wall_s"))
 
@@ -58,7 +57,7 @@ def build_parser() -> UserErrorParser:
         "--contact",
         action="store_true",
         help="the contact comparison: every method presses a wall and a soft object "
-        f"(--reference press; default methods {','.join(CONTACT_METHODS)})",
+        f"(--reference press; default methods {','.join(force_methods())})",
     )
     p.add_argument(
         "--jobs",
@@ -87,8 +86,8 @@ def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[A
     from common.summary import summarize  # noqa: PLC0415
 
     robots = names(args.robots, ROBOTS, "robot")
-    default = CONTACT_METHODS if args.contact else METHODS
-    methods = names(args.methods or ",".join(default), METHODS, "method")
+    default = force_methods() if args.contact else method_names()
+    methods = names(args.methods or ",".join(default), method_names(), "method")
     m2s, s2m = resolve_profiles(args)
     environments = ("wall", "soft") if args.contact else (None,)
     configs = [

@@ -46,7 +46,8 @@ from pathlib import Path
 from typing import Any
 
 from common.channel.models import DEFAULT_SPEC
-from common.config import ENVIRONMENTS, METHODS, REFERENCES
+from common.config import ENVIRONMENTS, REFERENCES
+from common.control.methods import DEFAULT_METHOD, method_names
 from common.errors import UserError
 from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe
@@ -77,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder (logs, summary.json)")
     p.add_argument("--duration-s", type=nonneg_float, help="run length [s] (default reference)")
     p.add_argument("--delay", default=DEFAULT_SPEC, help="profile SPEC or FILE.toml")
-    p.add_argument("--method", choices=METHODS, default="smo")
+    p.add_argument("--method", choices=method_names(), default=DEFAULT_METHOD)
     p.add_argument("--reference", choices=REFERENCES, default="five")
     p.add_argument(
         "--environment", choices=ENVIRONMENTS, default="free", help="what the slave touches"

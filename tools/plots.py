@@ -24,7 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from common.channel.spec import format_spec
-from common.control.controllers import shows_force
+from common.control.methods import shows_force
 from common.metrics import at_position
 from common.sim import SimResult
 from common.units import NS_PER_S

@@ -46,7 +46,9 @@ from pathlib import Path
 from typing import Any
 
 from common.channel.spec import describe, profile_from_dict
-from common.config import ENVIRONMENTS, METHODS, REFERENCES, ROBOTS
+from common.config import ENVIRONMENTS, REFERENCES, ROBOTS
+from common.control.methods import method as method_record
+from common.control.methods import method_names
 from common.errors import UserError
 from plumbing.cliargs import UserErrorParser, guarded, positive_float, positive_int
 from plumbing.files import read_text
@@ -154,7 +156,7 @@ def build_parser() -> UserErrorParser:
         description="Run a grid of teleop-sim cases (methods x delay profiles x seeds) "
         "in parallel on Dask; write sweep.csv (one row per case) and map.png.",
     )
-    p.add_argument("--methods", required=True, help=f"comma list of {', '.join(METHODS)}")
+    p.add_argument("--methods", required=True, help=f"comma list of {', '.join(method_names())}")
     p.add_argument(
         "--delays",
         required=True,
@@ -198,8 +200,7 @@ def cases_of(args: argparse.Namespace) -> list[Case]:
 
     methods = _list(args.methods, "methods")
     for m in methods:
-        if m not in METHODS:
-            raise UserError(f"unknown method '{m}' (choose from {', '.join(METHODS)})")
+        method_record(m)  # a registered name (UserError otherwise)
     seeds = []
     for s in _list(args.seeds, "seeds"):
         if not s.isdigit():

@@ -61,6 +61,7 @@ from common.control.force import (
     tdpa_port,
     wave_master,
 )
+from common.control.methods import method as method_record
 from common.control.smo import (
     SmoParams,
     SmoState,
@@ -94,15 +95,6 @@ REPLAY_MAX = 4000
 # A feedback playout that moves more than this in one period jumped over missing
 # measurements (a gap); steady playout moves 1 +- receiver.max_rate. [periods]
 OBSERVER_JUMP = 2.0
-
-METHODS = ("smo", "smo-dc", "pd", "plike", "cdob", "pf", "wave", "tdpa", "smo-fr")
-#: The force-reflecting methods (docs/force.md): the slave reports the environment's force.
-FORCE_METHODS = ("pf", "wave", "tdpa", "smo-fr")
-
-
-def shows_force(environment: str, method: str | None) -> bool:
-    """Whether a run has forces to report: an object to touch, or a force-reflecting method."""
-    return environment != "free" or method in FORCE_METHODS
 
 
 class Gains(NamedTuple):
@@ -253,8 +245,7 @@ class Controller:
         model: Any = None,
         surface_limits: tuple = (0.02, 50.0, 3000.0, 5e-5),
     ) -> None:
-        if method not in METHODS:
-            raise UserError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
+        method_record(method)  # a registered name (UserError otherwise)
         self.method = method
         self.J_nom = J_nom
         self.b_nom = b_nom
@@ -695,7 +686,8 @@ def make_controller(
     """Build a controller by name with the tuning rules of this module's docstring.
 
     Args:
-        method: one of :data:`METHODS`.
+        method: a name in :data:`common.control.methods.REGISTRY`; an added method is
+            built as its registered Controller subclass.
         J_nom: nominal inertia per joint. [kg m^2]
         b_nom: nominal viscous friction per joint. [N m s/rad]
         dt_s: loop period. [s]
@@ -722,8 +714,7 @@ def make_controller(
     Raises:
         UserError: unknown method, or P-like's damping condition violated.
     """
-    if method not in METHODS:
-        raise UserError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
+    added = method_record(method).controller_class()
     gains = pd_gains(J_nom, omega_n_rad_s, zeta)
     smo = None
     if method in ("smo", "smo-dc", "smo-fr"):
@@ -743,10 +734,10 @@ def make_controller(
                 )
     history_len = max(2, round(smo_history_s / dt_s)) if method == "smo-dc" else 0
     contact = pd_gains(J_nom, contact_omega_n_rad_s, 1.0)
-    if method == "smo-fr" and model is None:
-        raise UserError("smo-fr needs the slave's model")
+    if method_record(method).needs_slave_model and model is None:
+        raise UserError(f"{method} needs the slave's model")
     threshold, k_min, k_max, rate_m_s = surface_limits
-    return Controller(
+    return (added or Controller)(
         method,
         J_nom=J_nom,
         b_nom=b_nom,

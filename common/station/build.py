@@ -15,6 +15,7 @@ import numpy as np
 from common.config import Config
 from common.control.controllers import Controller, make_controller, pd_gains
 from common.control.dob import dob_params
+from common.control.methods import method as method_record
 from common.control.operator import HandParams
 from common.control.reference import Press, Reference, make_reference
 from common.errors import UserError
@@ -102,7 +103,7 @@ def controller_from_config(
         wave_impedance_scale=c.force.wave_impedance_scale,
         wave_filter_hz=c.force.wave_filter_hz,
         wave_matched=c.force.wave_matching,
-        model=nominal_robot(c) if c.run.method == "smo-fr" else None,
+        model=nominal_robot(c) if method_record(c.run.method).needs_slave_model else None,
         surface_limits=(
             c.force.contact_threshold_n,
             c.force.min_stiffness_n_per_m,

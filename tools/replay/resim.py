@@ -19,7 +19,7 @@ import numpy as np
 from common import analysis as an
 from common.channel.models import delay_upper_bound_s
 from common.channel.spec import profile_from_dict
-from common.config import METHODS
+from common.control.methods import method as method_record
 from common.errors import UserError
 from common.messages import Command, Feedback, MasterState, MessageError, SlaveState
 from common.metrics import json_safe
@@ -142,8 +142,8 @@ def resim(
     logs: Sequence[LogFile], method: str | None, out: Path, pair: str | None = None
 ) -> dict[str, Any]:  # noqa: E501
     """Re-run ``common.sim.run`` on the delays the recorded run experienced."""
-    if method is not None and method not in METHODS:
-        raise UserError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+    if method is not None:
+        method_record(method)  # a registered name (UserError otherwise)
     ex = extract_traces(logs, pair)
     config, traces, bounds = ex["config"], ex["traces"], ex["bounds"]
     m_rows, n = ex["master_rows"], ex["periods"]
