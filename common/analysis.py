@@ -38,13 +38,10 @@ import numpy as np
 
 from common.channel.models import (
     ChannelProfile,
-    ChannelRngs,
-    ChannelState,
     ReplayDelay,
     Scenario,
     TraceDelay,
     delay_moments,
-    draw_detailed,
 )
 from common.channel.spec import profile_from_dict
 from common.metrics import GAP_SUMMARY_KEYS, delay_stats, is_stable, tracking_metrics
@@ -643,26 +640,6 @@ class PhaseSplit:
                     entry[name].update(min_s=int(a.min()) / NS_PER_S, max_s=int(a.max()) / NS_PER_S)
             out.append(entry)
         return out
-
-
-def redraw_delays(
-    profile: ChannelProfile, seed: int, direction: str, n: int, dt_ns: int, pair: str = "default"
-) -> np.ndarray:
-    """The drawn delay per message of a simulator run (``SimLog.m2s_delay_ns``), -1 if lost.
-
-    A log holds the draws of the messages that were released (``RelayRecord``), not of
-    those still in flight when the run ended; the simulator draws one message per period
-    at ``k * dt_ns`` from streams seeded by the run seed, independent of the control, so
-    the same calls give all of them again.
-    """
-    rngs = ChannelRngs.from_seed(seed, direction, pair)
-    state = ChannelState()
-    out = np.full(n, -1, dtype=np.int64)
-    for k in range(n):
-        res = draw_detailed(profile, state, k * dt_ns, rngs)
-        state = res.state
-        out[k] = -1 if res.lost else res.delay_ns[0]
-    return out
 
 
 # --------------------------------------------------------------------------- traces

@@ -2,7 +2,10 @@
 
 Pure: a :class:`common.sim.SimResult` in, a JSON-able dict out. ``teleop-replay report``
 computes the same tracking metrics from a log (:mod:`common.analysis`) with the same
-function, :func:`common.metrics.tracking_metrics`.
+function, :func:`common.metrics.tracking_metrics`. What only the simulator knows of a run
+(:func:`simulator_facts`: whether it stopped early, the delays it drew for every message,
+lost or still in flight included) ``teleop-sim --mcap`` writes into its log, and the report
+reads it from there.
 """
 
 from __future__ import annotations
@@ -20,6 +23,25 @@ from common.metrics import (
     tracking_metrics,
 )
 from common.sim import SimResult
+
+#: Name of the metadata record holding :func:`simulator_facts` in a ``teleop-sim`` log.
+SIM_FACTS_RECORD = "sim_result"
+
+
+def simulator_facts(result: SimResult) -> dict[str, Any]:
+    """What only the simulator knows of a run (deterministic: no wall clock).
+
+    ``diverged``: it stopped early (``common.sim`` ``DIVERGED_RAD`` or a singular linkage);
+    ``m2s_delay`` and ``s2m_delay``: the statistics of the delay it drew per message.
+    """
+    log = result.log
+    return json_safe(
+        {
+            "diverged": log.diverged,
+            "m2s_delay": delay_stats(log.m2s_delay_ns),
+            "s2m_delay": delay_stats(log.s2m_delay_ns),
+        }
+    )
 
 
 def summarize(result: SimResult) -> dict[str, Any]:
@@ -50,9 +72,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
         delay_m2s=format_spec(result.profiles[0]),
         delay_s2m=format_spec(result.profiles[1]),
         realtime_factor=summary["sim_duration_s"] / result.wall_s if result.wall_s > 0 else None,
-        diverged=log.diverged,
-        m2s_delay=delay_stats(log.m2s_delay_ns),
-        s2m_delay=delay_stats(log.s2m_delay_ns),
+        **simulator_facts(result),
         rejected_commands=log.rejected_commands,
     )
     summary.update(

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from common.control.methods import method_names
 from common.messages import keys, spec_of
 from plumbing.logread import decode_record, iter_records
 from tools.replay.cli import main
@@ -346,3 +347,31 @@ def test_resim_ignores_forged_deliveries(sim_log, tmp_path):
     assert main(["resim", str(forged_path), "--out", str(dirty)]) == 0
     for d in ("m2s", "s2m"):
         assert (dirty / f"trace_{d}.csv").read_text() == (clean / f"trace_{d}.csv").read_text()
+
+
+@pytest.mark.parametrize("method", method_names())
+def test_report_of_every_method_is_the_simulators_summary(method, tmp_path):
+    """teleop-sim's summary and teleop-replay report's of that run's MCAP: one summary."""
+    lossy = "gaussian:0.1,0.01;loss=gilbert:0.01,0.2,0,1"  # bursts of loss: gaps in both
+    argv = ["--method", method, "--duration-s", "2", "--delay", lossy]
+    argv += ["--mcap", str(tmp_path / "sim.mcap"), "--summary", str(tmp_path / "sim.json")]
+    assert sim_main([*argv, "--quiet"]) == 0
+    out = tmp_path / "r"
+    assert main(["report", str(tmp_path / "sim.mcap"), "--out", str(out), "--no-plots"]) == 0
+    sim = json.loads((tmp_path / "sim.json").read_text())
+    rep = json.loads((out / "summary.json").read_text())
+    assert _diff(sim, rep, SIM_ONLY_WALL) == {}
+
+
+def test_report_of_a_diverged_run_says_so(tmp_path):
+    """A run the simulator stopped early: the report takes that from the log, not a guess."""
+    argv = ["--method", "pd", "--delay", "constant:0.3", "--duration-s", "20"]
+    argv += ["--mcap", str(tmp_path / "sim.mcap"), "--summary", str(tmp_path / "sim.json")]
+    assert sim_main([*argv, "--quiet"]) == 0
+    sim = json.loads((tmp_path / "sim.json").read_text())
+    assert sim["diverged"]
+    assert not sim["stable"]
+    out = tmp_path / "r"
+    assert main(["report", str(tmp_path / "sim.mcap"), "--out", str(out), "--no-plots"]) == 0
+    rep = json.loads((out / "summary.json").read_text())
+    assert _diff(sim, rep, SIM_ONLY_WALL) == {}

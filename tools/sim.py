@@ -77,10 +77,14 @@ def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     )
     m2s, s2m = resolve_profiles(args)
     if getattr(args, "mcap", None):
+        from common.summary import SIM_FACTS_RECORD, simulator_facts  # noqa: PLC0415
         from plumbing.recorder import Recorder, SimSink  # noqa: PLC0415
 
         with Recorder(args.mcap, metadata=sim_metadata(config, m2s, s2m)) as rec:
-            return run_and_summarize(config, m2s, s2m, sink=SimSink(rec))
+            result, summary = run_and_summarize(config, m2s, s2m, sink=SimSink(rec))
+            facts = json.dumps(simulator_facts(result))
+            rec.add_metadata(SIM_FACTS_RECORD, {"json": facts})
+            return result, summary
     return run_and_summarize(config, m2s, s2m)
 
 

@@ -3,14 +3,15 @@
 One pass over the merged files (:func:`collect`) feeds the accumulators of
 :mod:`common.analysis`; :func:`build_summary` turns them into ``summary.json``. On a
 ``teleop-sim`` log the tracking metrics are bit for bit the simulator's (same arrays, same
-:func:`common.metrics.tracking_metrics`); on a networked run they are the demo's, plus the
-realized delays per direction, relay timing and loop timing.
+:func:`common.metrics.tracking_metrics`), and what only the simulator knew (whether it
+stopped early, the delays it drew) is read from its ``sim_result`` record
+(:func:`common.summary.simulator_facts`), not recomputed; on a networked run they are the
+demo's, plus the realized delays per direction, relay timing and loop timing.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,14 +35,13 @@ from common.messages import (
 )
 from common.metrics import (
     contact_stable,
-    delay_stats,
     force_metrics,
     json_safe,
     playout_keys,
     playout_summary,
 )
-from common.sim import DIVERGED_RAD
-from common.station.build import device_robot, reference_from_config, run_duration_s
+from common.station.build import device_robot, reference_from_config
+from common.summary import SIM_FACTS_RECORD
 from plumbing.logread import decode_record
 from tools.replay.reading import (
     NS_PER_S,
@@ -217,21 +217,6 @@ def _scenarios(logs: Sequence[LogFile]) -> dict[str, Scenario]:
     return out
 
 
-def sim_diverged(
-    config: Any, bounds: tuple[float, float], n_slave: int, last: Any, last_master: Any
-) -> bool:
-    """Whether a simulator log stopped early (``common.sim`` ``DIVERGED_RAD``)."""
-    reference_s = reference_from_config(config, device_robot(config, "master")).duration_s
-    dur = run_duration_s(config, reference_s, bounds, None)
-    n = int(round(dur / config.run.dt_s))
-    if n_slave < n:
-        return True
-    if last is None or last_master is None:
-        return False
-    err = abs(last[0] - last_master[0]) + abs(last[1] - last_master[1])
-    return not math.isfinite(err) or err > DIVERGED_RAD
-
-
 def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, Any]:
     """The contact metrics (``common.metrics.force_metrics``) of a log's state records."""
     n = max(force_m) + 1 if force_m else 0
@@ -262,13 +247,13 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
         if d in profiles:
             with contextlib.suppress(Exception):
                 prof_objs[d] = profile_from_dict(profiles[d])
-    finished = True
-    if acc["sim"] and config is not None and not collector.streaming and len(prof_objs) == 2:
-        a = collector.arrays()
-        last_m = a["q_m"][len(a["q_s"]) - 1] if len(a["q_s"]) else None
-        last_s = a["q_s"][-1] if len(a["q_s"]) else None
-        bounds = (delay_upper_bound_s(prof_objs["m2s"]), delay_upper_bound_s(prof_objs["s2m"]))
-        finished = not sim_diverged(config, bounds, len(a["q_s"]), last_s, last_m)
+    # what only the simulator knew, recorded in its log (none: not a teleop-sim log, or one
+    # cut off before its end)
+    facts: dict = {}
+    for lf in logs:
+        found = json_field(lf.metadata, SIM_FACTS_RECORD, "json")
+        facts = found if isinstance(found, dict) else facts
+    finished = facts.get("diverged") is not True
     summary: dict[str, Any] = collector.result(finished)
     wall = None
     for lf in logs:
@@ -287,14 +272,10 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
         summary[f"delay_{d}"] = format_spec(prof_objs[d]) if d in prof_objs else None
     if acc["sim"]:
         summary["realtime_factor"] = summary["sim_duration_s"] / wall if wall else None
-        summary["diverged"] = not finished
-        n = len(collector.arrays()["q_m"]) if not collector.streaming else None
+        summary["diverged"] = facts.get("diverged")
         for d in ("m2s", "s2m"):
-            if d in prof_objs and n is not None and config is not None:
-                drawn = an.redraw_delays(
-                    prof_objs[d], config.run.seed, d, n, round(config.run.dt_s * NS_PER_S)
-                )
-                summary[f"{d}_delay"] = delay_stats(drawn)
+            if f"{d}_delay" in facts:
+                summary[f"{d}_delay"] = facts[f"{d}_delay"]
         if acc["last_slave"] is not None:
             summary["rejected_commands"] = int(acc["last_slave"].rejected_total)
     elif acc["last_slave"] is not None:
