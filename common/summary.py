@@ -44,6 +44,50 @@ def simulator_facts(result: SimResult) -> dict[str, Any]:
     )
 
 
+def run_identity(config: Any, delay_specs: dict[str, str | None]) -> dict[str, Any]:
+    """Which run it was: robot, method, reference, seed and each direction's profile."""
+    return {
+        "robot": config.run.robot,
+        "method": config.run.method,
+        "reference": config.run.reference,
+        "seed": config.run.seed,
+        "delay_m2s": delay_specs.get("m2s"),
+        "delay_s2m": delay_specs.get("s2m"),
+    }
+
+
+def assemble(
+    tracking: dict[str, Any],
+    *,
+    playout: tuple[dict[str, Any], dict[str, Any]],
+    force: dict[str, Any] | None,
+    config: Any,
+    finished: bool,
+) -> dict[str, Any]:
+    """The summary's shared part, from the simulator's arrays and from a log's alike.
+
+    Args:
+        tracking: :func:`common.metrics.tracking_metrics` of the run.
+        playout: :func:`common.metrics.playout_summary` of the m2s and s2m playouts.
+        force: :func:`common.metrics.force_metrics` of the run (None: not known).
+        config: The run's configuration (None: not known; no force verdict then).
+        finished: The run reached its end (not stopped early).
+
+    Returns:
+        ``tracking`` plus the playout keys and, where known, the force keys and the
+        environment; with an object, the press target and ``stable`` by
+        :func:`common.metrics.contact_stable` instead of the free-space verdict.
+    """
+    summary = dict(tracking)
+    summary.update(playout_keys(*playout))
+    if force is not None and config is not None:
+        summary.update(force, environment=config.environment.kind)
+        if config.environment.kind != "free":
+            summary["contact_force_target_n"] = config.reference.press_force_n
+            summary["stable"] = contact_stable(summary, force, finished)
+    return summary
+
+
 def summarize(result: SimResult) -> dict[str, Any]:
     """The ``teleop-sim`` summary: tracking metrics, delays, run description."""
     log = result.log
@@ -62,23 +106,14 @@ def summarize(result: SimResult) -> dict[str, Any]:
         gap_s2m_ns=m.playout_gap_ns,
         gap_threshold_ns=round(result.config.receiver.reanchor_gap_s * 1e9),
     )
-    summary["wall_s"] = result.wall_s
     cfg = result.config
+    specs = {"m2s": format_spec(result.profiles[0]), "s2m": format_spec(result.profiles[1])}
     summary.update(
-        robot=cfg.run.robot,
-        method=cfg.run.method,
-        reference=cfg.run.reference,
-        seed=cfg.run.seed,
-        delay_m2s=format_spec(result.profiles[0]),
-        delay_s2m=format_spec(result.profiles[1]),
+        wall_s=result.wall_s,
+        **run_identity(cfg, specs),
         realtime_factor=summary["sim_duration_s"] / result.wall_s if result.wall_s > 0 else None,
         **simulator_facts(result),
         rejected_commands=log.rejected_commands,
-    )
-    summary.update(
-        playout_keys(
-            playout_summary(log.m2s_playout, log.dt_s), playout_summary(log.s2m_playout, log.dt_s)
-        )
     )
     force = force_metrics(
         dt_s=log.dt_s,
@@ -92,8 +127,10 @@ def summarize(result: SimResult) -> dict[str, Any]:
         passivity_m=m.passivity_j,
         passivity_s=s.passivity_j,
     )
-    summary.update(force, environment=cfg.environment.kind)
-    if cfg.environment.kind != "free":
-        summary["contact_force_target_n"] = cfg.reference.press_force_n
-        summary["stable"] = contact_stable(summary, force, not log.diverged)
-    return json_safe(summary)
+    playout = (
+        playout_summary(log.m2s_playout, log.dt_s),
+        playout_summary(log.s2m_playout, log.dt_s),
+    )
+    return json_safe(
+        assemble(summary, playout=playout, force=force, config=cfg, finished=not log.diverged)
+    )

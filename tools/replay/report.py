@@ -34,14 +34,12 @@ from common.messages import (
     SlaveState,
 )
 from common.metrics import (
-    contact_stable,
     force_metrics,
     json_safe,
-    playout_keys,
     playout_summary,
 )
 from common.station.build import device_robot, reference_from_config
-from common.summary import SIM_FACTS_RECORD
+from common.summary import SIM_FACTS_RECORD, assemble, run_identity
 from plumbing.logread import decode_record
 from tools.replay.reading import (
     NS_PER_S,
@@ -226,15 +224,11 @@ def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, An
     sl = np.asarray(force_s, dtype=float).reshape(-1, 7)
     robot = device_robot(config, "master")
     hold = reference_from_config(config, robot).hold_window_s
-    out = force_metrics(
+    return force_metrics(
         dt_s=config.run.dt_s, method=config.run.method, f_display=m[:, 0:2],
         f_contact=sl[:, 0:2], f_hat=sl[:, 2:4], penetration=sl[:, 4], cmd_pos=sl[:, 5],
         hold_window_s=hold, passivity_m=m[:, 2], passivity_s=sl[:, 6],
     )  # fmt: skip
-    out["environment"] = config.environment.kind
-    if config.environment.kind != "free":
-        out["contact_force_target_n"] = config.reference.press_force_n
-    return out
 
 
 def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any]:
@@ -254,22 +248,26 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
         found = json_field(lf.metadata, SIM_FACTS_RECORD, "json")
         facts = found if isinstance(found, dict) else facts
     finished = facts.get("diverged") is not True
-    summary: dict[str, Any] = collector.result(finished)
+    period_s = config.run.dt_s if config is not None else 1e-3
+    last = acc["last_playout"]
+    playout = (playout_summary(last["m2s"], period_s), playout_summary(last["s2m"], period_s))
+    force = None
+    if config is not None and acc["force_s"]:
+        force = log_force_metrics(config, acc["force_m"], acc["force_s"])
+    summary = assemble(
+        collector.result(finished), playout=playout, force=force, config=config, finished=finished
+    )
     wall = None
     for lf in logs:
         w = lf.metadata.get("run", {}).get("wall_s")
         if w is not None:
             wall = float(w)
     summary["wall_s"] = wall  # the simulator's wall clock is not in the log (unless recorded)
+    specs = {d: format_spec(p) for d, p in prof_objs.items()}
     if config is not None:
-        summary.update(
-            robot=config.run.robot,
-            method=config.run.method,
-            reference=config.run.reference,
-            seed=config.run.seed,
-        )
-    for d in ("m2s", "s2m"):
-        summary[f"delay_{d}"] = format_spec(prof_objs[d]) if d in prof_objs else None
+        summary.update(run_identity(config, specs))
+    else:
+        summary.update(delay_m2s=specs.get("m2s"), delay_s2m=specs.get("s2m"))
     if acc["sim"]:
         summary["realtime_factor"] = summary["sim_duration_s"] / wall if wall else None
         summary["diverged"] = facts.get("diverged")
@@ -288,16 +286,6 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
             entry["configured"]["bound_s"] = delay_upper_bound_s(prof_objs[d])
         realized[d] = entry
     summary["realized_delay"] = realized
-    if config is not None and acc["force_s"]:
-        force = log_force_metrics(config, acc["force_m"], acc["force_s"])
-        summary.update(force)
-        if config.environment.kind != "free":
-            summary["stable"] = contact_stable(summary, force, finished)
-    period_s = config.run.dt_s if config is not None else 1e-3
-    last = acc["last_playout"]
-    summary.update(
-        playout_keys(playout_summary(last["m2s"], period_s), playout_summary(last["s2m"], period_s))
-    )
     relay = {}
     for d, accs in acc["relay"].items():
         if accs["realized"].count:
