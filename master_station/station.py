@@ -38,7 +38,6 @@ import zenoh
 from common.channel.models import DEFAULT_SPEC, delay_upper_bound_s
 from common.channel.spec import format_spec
 from common.config import Config, to_dict
-from common.control.methods import method_names
 from common.messages import Command, Feedback, MasterState, PlayoutState, keys, validate_pair
 from common.metrics import playout_summary
 from common.station.build import (
@@ -49,7 +48,13 @@ from common.station.build import (
     run_duration_s,
 )
 from common.station.master import master_init, master_period
-from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
+from plumbing.cliargs import (
+    EXIT_FAILURE,
+    UserErrorParser,
+    add_method_argument,
+    guarded,
+    nonneg_float,
+)
 from plumbing.files import load_profiles
 from plumbing.station import (
     Channels,
@@ -68,7 +73,7 @@ NAME = "teleop-master"
 def build_parser() -> UserErrorParser:
     """Parser of ``teleop-master``."""
     p = station_parser(NAME, "Master station (Zenoh client).")
-    p.add_argument("--method", choices=method_names(), help="controller (default: config, smo)")
+    add_method_argument(p)
     p.add_argument(
         "--delay",
         default=DEFAULT_SPEC,

@@ -107,6 +107,7 @@ from common.messages import DIRECTION_M2S, DIRECTION_S2M, RelayRecord, keys, top
 from common.metrics import json_safe
 from plumbing.cliargs import (
     UserErrorParser,
+    add_connect_argument,
     error_text,
     guarded,
     nonneg_float,
@@ -836,7 +837,7 @@ def build_set_parser() -> argparse.ArgumentParser:
     p = UserErrorParser(
         prog="teleop-netem set", description="Change a running relay's profile or scenario."
     )
-    p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint")
+    add_connect_argument(p, DEFAULT_LISTEN)
     p.add_argument("--pair", help="only this station pair (default: all pairs)")
     p.add_argument("--direction", choices=("m2s", "s2m", "both"), default="both")
     what = p.add_mutually_exclusive_group(required=True)

@@ -1,6 +1,9 @@
-"""Command-line conventions every command shares: one-line errors, exit statuses, numbers.
+"""Command-line conventions every command shares: one-line errors, statuses, shared flags.
 
-Standard library only, so that light commands (``teleop-certs``) do not import numpy.
+The flags several commands take (``--config``, ``--set``, ``--method``, ``--pair``,
+``--connect``) are declared here once, as are the number types and exit statuses.
+Standard library only (and the method registry, which is), so that light commands
+(``teleop-certs``) do not import numpy.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import sys
 from collections.abc import Callable
 from typing import NoReturn
 
+from common.control.methods import method_names
 from common.errors import ModelError, UserError
 
 
@@ -35,6 +39,49 @@ def _integer(text: str) -> int:
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, whose: str = "") -> None:
+    """``--config FILE.toml`` and the repeatable ``--set SECTION.KEY=VALUE``.
+
+    Args:
+        parser: The command's parser.
+        whose: Appended to the help texts (e.g. "for both stations").
+    """
+    suffix = f" {whose}" if whose else ""
+    parser.add_argument("--config", metavar="FILE.toml", help=f"TOML configuration file{suffix}")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help=f"override one setting (repeatable), e.g. --set pd.omega_n_rad_s=20{suffix}",
+    )
+
+
+def add_method_argument(parser: argparse.ArgumentParser, default: str | None = None) -> None:
+    """``--method``, one of the registered methods (``common.control.methods``)."""
+    parser.add_argument(
+        "--method",
+        choices=method_names(),
+        default=default,
+        help=f"control method (default {default or 'the configuration, smo: the paper'})",
+    )
+
+
+def add_pair_argument(parser: argparse.ArgumentParser) -> None:
+    """``--pair NAME``: which master and slave belong together (their topics' prefix)."""
+    parser.add_argument("--pair", default="default", help="station pair name (default %(default)s)")
+
+
+def add_connect_argument(parser: argparse.ArgumentParser, default: str | None) -> None:
+    """``--connect ENDPOINT``: the relay (or router) to connect to."""
+    parser.add_argument(
+        "--connect",
+        default=default,
+        metavar="ENDPOINT",
+        help="relay endpoint" + (" (default %(default)s)" if default else ""),
+    )
 
 
 def positive_float(text: str) -> float:

@@ -37,7 +37,13 @@ from common.errors import UserError
 from common.metrics import playout_summary
 from common.model.devices import Device, DeviceReading
 from common.records import Pair
-from plumbing.cliargs import UserErrorParser, positive_float
+from plumbing.cliargs import (
+    UserErrorParser,
+    add_config_arguments,
+    add_connect_argument,
+    add_pair_argument,
+    positive_float,
+)
 from plumbing.live import add_live_argument, start_live, with_live
 from plumbing.pki import station_config_path
 from plumbing.realtime import (
@@ -74,8 +80,8 @@ def station_parser(name: str, description: str) -> UserErrorParser:
 
 def add_station_arguments(p: argparse.ArgumentParser) -> None:
     """The flags both stations share (``--connect``, ``--pair``, ``--config``, ``--set`` ...)."""
-    p.add_argument("--connect", default=DEFAULT_LISTEN, help="relay endpoint (default %(default)s)")
-    p.add_argument("--pair", default="default", help="station pair name (default %(default)s)")
+    add_connect_argument(p, DEFAULT_LISTEN)
+    add_pair_argument(p)
     p.add_argument("--robot", choices=("pantograph", "scara"), help="robot (default: config)")
     p.add_argument(
         "--environment",
@@ -93,14 +99,7 @@ def add_station_arguments(p: argparse.ArgumentParser) -> None:
         metavar="PATH.mcap",
         help="MCAP file of all traffic and state (default runs/ROLE-YYYYmmdd-HHMMSS.mcap)",
     )
-    p.add_argument("--config", help="TOML configuration file")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="configuration override (repeatable)",
-    )
+    add_config_arguments(p)
     p.add_argument("--rate-hz", type=positive_float, help="loop rate [Hz] (default: config)")
     p.add_argument(
         "--device",

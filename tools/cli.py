@@ -16,18 +16,6 @@ from plumbing.files import load_profiles
 PAPER_DELAY = "gaussian:0.5,0.025"
 
 
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """The shared ``--config`` and ``--set`` flags."""
-    parser.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override one setting (repeatable), e.g. --set pd.omega_n_rad_s=20",
-    )
-
-
 def add_delay_arguments(parser: argparse.ArgumentParser) -> None:
     """``--delay``, ``--delay-m2s``, ``--delay-s2m`` (SPEC or TOML profile path)."""
     parser.add_argument(

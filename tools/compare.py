@@ -24,9 +24,15 @@ from common.config import REFERENCES, ROBOTS
 from common.control.methods import force_methods, method_names
 from common.errors import UserError
 from common.metrics import SUMMARY_KEYS
-from plumbing.cliargs import UserErrorParser, guarded, nonneg_int, positive_int
+from plumbing.cliargs import (
+    UserErrorParser,
+    add_config_arguments,
+    guarded,
+    nonneg_int,
+    positive_int,
+)
 from plumbing.files import load_config
-from tools.cli import add_config_arguments, add_delay_arguments, resolve_profiles
+from tools.cli import add_delay_arguments, resolve_profiles
 
 PROG = "teleop-compare"
 COLUMNS = ("robot", "method", *SUMMARY_KEYS)

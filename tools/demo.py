@@ -47,12 +47,20 @@ from typing import Any
 
 from common.channel.models import DEFAULT_SPEC
 from common.config import ENVIRONMENTS, REFERENCES
-from common.control.methods import DEFAULT_METHOD, method_names
+from common.control.methods import DEFAULT_METHOD
 from common.errors import UserError
 from common.messages import MessageError, keys, validate_pair
 from common.metrics import json_safe
 from common.station.build import device_robot, reference_from_config
-from plumbing.cliargs import EXIT_FAILURE, UserErrorParser, guarded, nonneg_float
+from plumbing.cliargs import (
+    EXIT_FAILURE,
+    UserErrorParser,
+    add_config_arguments,
+    add_method_argument,
+    add_pair_argument,
+    guarded,
+    nonneg_float,
+)
 from plumbing.files import load_config, load_profiles
 from plumbing.live import LiveMerge, add_live_argument, start_live
 from plumbing.logread import decode_record, iter_records
@@ -78,17 +86,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder (logs, summary.json)")
     p.add_argument("--duration-s", type=nonneg_float, help="run length [s] (default reference)")
     p.add_argument("--delay", default=DEFAULT_SPEC, help="profile SPEC or FILE.toml")
-    p.add_argument("--method", choices=method_names(), default=DEFAULT_METHOD)
+    add_method_argument(p, DEFAULT_METHOD)
     p.add_argument("--reference", choices=REFERENCES, default="five")
     p.add_argument(
         "--environment", choices=ENVIRONMENTS, default="free", help="what the slave touches"
     )
     p.add_argument("--robot", choices=("pantograph", "scara"), default="pantograph")
     p.add_argument("--listen", default=DEFAULT_LISTEN, help="relay endpoint")
-    p.add_argument("--pair", default="default")
+    add_pair_argument(p)
     p.add_argument("--seed", type=int, default=0, help="relay seed")
-    p.add_argument("--set", action="append", default=[], help="config override for both stations")
-    p.add_argument("--config", help="TOML config for both stations")
+    add_config_arguments(p, "for both stations")
     p.add_argument(
         "--rt-priority",
         type=int,

@@ -19,11 +19,16 @@ from pathlib import Path
 from typing import Any
 
 from common.config import ENVIRONMENTS, REFERENCES, ROBOTS
-from common.control.methods import method_names
-from plumbing.cliargs import UserErrorParser, guarded, nonneg_int, positive_float
+from plumbing.cliargs import (
+    UserErrorParser,
+    add_config_arguments,
+    add_method_argument,
+    guarded,
+    nonneg_int,
+    positive_float,
+)
 from plumbing.files import load_config
 from tools.cli import (
-    add_config_arguments,
     add_delay_arguments,
     check_output,
     environment_sets,
@@ -42,7 +47,7 @@ def build_parser() -> UserErrorParser:
         "(Dikyar et al. 2010): master, channel and slave at 1 kHz in simulated time.",
     )
     p.add_argument("--robot", choices=ROBOTS, help="default pantograph")
-    p.add_argument("--method", choices=method_names(), help="default smo (the paper)")
+    add_method_argument(p)
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
     p.add_argument(
         "--environment", choices=ENVIRONMENTS, help="what the slave touches (default free)"

@@ -50,7 +50,13 @@ from common.config import ENVIRONMENTS, REFERENCES, ROBOTS
 from common.control.methods import method as method_record
 from common.control.methods import method_names
 from common.errors import UserError
-from plumbing.cliargs import UserErrorParser, guarded, positive_float, positive_int
+from plumbing.cliargs import (
+    UserErrorParser,
+    add_config_arguments,
+    guarded,
+    positive_float,
+    positive_int,
+)
 from plumbing.files import read_text
 from plumbing.realtime import install_shutdown_signals
 from plumbing.supervise import PARENT_PID_ENV, end_with_parent
@@ -170,10 +176,7 @@ def build_parser() -> UserErrorParser:
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
     p.add_argument("--environment", choices=ENVIRONMENTS, help="what the slave touches")
     p.add_argument("--duration-s", type=positive_float, help="simulated time per case")
-    p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
-    p.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="repeatable"
-    )
+    add_config_arguments(p, "for every case")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     where = p.add_mutually_exclusive_group()
     where.add_argument(
