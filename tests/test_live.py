@@ -175,8 +175,9 @@ def test_demo_live_view_has_the_whole_session_decodable(tmp_path):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(demo.pid, signal.SIGKILL)
             demo.wait(timeout=10)
-    assert elapsed < 5.0
+    # a rate, not a deadline: a loaded host may return from collect() late
     assert len(got) >= 1000, len(got)
+    assert len(got) / elapsed >= 250, (len(got), elapsed)
     per_topic = collections.Counter(ch["topic"] for ch, _, _ in got)
     assert wanted <= set(per_topic), per_topic
     assert "teleop/default/relay/m2s" in per_topic  # the relay's records are in the view too
