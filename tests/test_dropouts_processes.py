@@ -23,6 +23,9 @@ from netem.probe import client_session, free_port
 K = keys(PAIR)
 STALL_S = 0.05
 GAP_NS = 20_000_000  # receiver.reanchor_gap_s
+# How long after a stall a hold or a stop it caused can begin [ns]: the catch-up of the
+# missed periods takes STALL_S; the playout then has what arrived meanwhile.
+AFTER_NS = 300_000_000
 
 
 def _stall(proc: Proc) -> tuple[int, int]:
@@ -89,12 +92,17 @@ def test_a_stall_of_the_receivers_own_process_is_not_a_gap(tmp_path):
     stopped = [s.stamp_ns for s in states if s.flags & FEEDBACK_FLAG_GAP_STOP]
 
     def near(windows, stall) -> bool:
-        return any(a <= stall[1] + 2 * 10**9 and b >= stall[0] - 10**8 for a, b in windows)
+        # A hold the stall caused starts at a period of the stall (the loop catches up
+        # the periods it missed on their nominal stamps) or right after it. A loaded host
+        # also holds a playout for 20-40 ms now and then on its own (seen in CI a second
+        # and more after the stall, and 5 s later): those are the host's gaps, not the
+        # stall's, so the window ends 0.3 s after the stall.
+        return any(a <= stall[1] + AFTER_NS and b >= stall[0] - 10**8 for a, b in windows)
 
     # the slave's own stall: no command gap, no stop; the master's own stall: no
     # feedback gap
-    assert not near(slave_gaps, slave_stall), slave_gaps
-    assert not [t for t in stopped if slave_stall[0] - 10**8 <= t <= slave_stall[1] + 10**9]
-    assert not near(master_gaps, master_stall), master_gaps
+    assert not near(slave_gaps, slave_stall), (slave_gaps, slave_stall)
+    assert not [t for t in stopped if slave_stall[0] - 10**8 <= t <= slave_stall[1] + AFTER_NS]
+    assert not near(master_gaps, master_stall), (master_gaps, master_stall)
     # both ran to the end, every period logged
     assert len(states) > 5000
