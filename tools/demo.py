@@ -330,6 +330,21 @@ def message_accounting(out: Path, pair: str, margin_ns: int = 20_000_000) -> dic
     return result
 
 
+def never_delivered(summary: dict[str, Any]) -> str:
+    """Messages never delivered per direction, as ``delays.png`` counts them ("lost").
+
+    ``lost_messages`` counts what the transport lost between a station and the relay; the
+    profile's own loss (and what the relay still held when the run ended) is here.
+    """
+    realized = summary.get("realized_delay", {})
+    parts = []
+    for d in ("m2s", "s2m"):
+        st = realized.get(d, {})
+        if st.get("lost") is not None:
+            parts.append(f"{d} {st['lost']} ({100 * (st.get('loss_fraction') or 0.0):.1f} %)")
+    return ", ".join(parts) or "none recorded"
+
+
 def summarize(out: Path, pair: str, wall_s: float) -> tuple[dict[str, Any], Any]:
     """The run's summary from the three logs in ``out``, and the report's accumulators.
 
@@ -497,7 +512,8 @@ def format_demo_summary(summary: dict[str, Any], out: Path, figures: list[Path])
         f"{us(summary.get('relay_lateness_p99_s'))}",
         f"{'loops within +-0.5 ms':24s} master {pct(loops.get('master'))}, "
         f"slave {pct(loops.get('slave'))}",
-        f"{'lost_messages':24s} {summary.get('lost_messages')}",
+        f"{'lost_messages':24s} {summary.get('lost_messages')} in transport; never delivered "
+        f"(the profile's loss, start and end): {never_delivered(summary)}",
         f"{'summary':24s} {out / 'summary.json'}",
     ]
     if figures:
