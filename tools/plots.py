@@ -469,7 +469,14 @@ def plot_compare(rows: Sequence[Mapping[str, Any]], out_dir: Path) -> list[Path]
     ax.set_ylabel("delay-aligned RMS error [rad]")
     ax.grid(True, axis="y", which="both", alpha=0.3)
     if methods:
-        ax.legend(title="method", fontsize="small", loc="upper left", ncols=min(5, len(methods)))
+        # outside the axes: inside, it covered the tallest bars' "unstable" labels
+        fig.legend(
+            *ax.get_legend_handles_labels(),
+            title="method",
+            fontsize="small",
+            loc="outside lower center",
+            ncols=min(9, len(methods)),
+        )
     fig.suptitle("Delay-aligned tracking error by method (hatched: unstable)", fontsize="medium")
     return [_save(fig, out_dir / "compare.png")]
 
@@ -595,6 +602,7 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
         st = summary["realized_delay"][d]
         conf = st.get("configured", {})
         ax_h, ax_c = axes[0][col], axes[1][col]
+        stats = ""
         if counts.size == 0:
             _note(ax_h, "no delivered message")
             _note(ax_c, "no delivered message")
@@ -615,14 +623,10 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
                 pdf = np.exp(-0.5 * ((x - mean_c) / std_c) ** 2) / (std_c * math.sqrt(2 * math.pi))
                 ax_h.plot(x, pdf, "k--", lw=1.0, label="configured N(mean, std)")
             ax_h.legend(loc="best", fontsize="small")
-            ax_h.text(
-                0.02,
-                0.97,
-                f"n = {st['count']}, lost = {st['lost']}, reordered = {st['reordered']}\n"
-                f"mean = {st['mean_s']:.4f} s, std = {st['std_s']:.4f} s",
-                transform=ax_h.transAxes,
-                va="top",
-                fontsize="small",
+            # the statistics go in the title: as text in the axes the legend covered them
+            stats = (
+                f"n = {st['count']}, lost = {st['lost']}, reordered = {st['reordered']}, "
+                f"mean = {st['mean_s']:.4f} s, std = {st['std_s']:.4f} s"
             )
             cdf = np.cumsum(counts) / counts.sum()
             ax_c.plot(edges + width, cdf, color=color, lw=1.5, label="realized")
@@ -633,7 +637,7 @@ def plot_log(acc: dict[str, Any], summary: dict[str, Any], out: Path) -> list[Pa
                     x, 0.5 * (1 + np.vectorize(math.erf)(z)), "k--", lw=1.0, label="configured"
                 )  # noqa: E501
             ax_c.legend(loc="best", fontsize="small")
-        ax_h.set_title(f"{d}: {conf.get('spec')}", fontsize="small")
+        ax_h.set_title(f"{d}: {conf.get('spec')}\n{stats}", fontsize="small")
         ax_h.set_xlabel("one-way delay [s]")
         ax_h.set_ylabel("density [1/s]")
         ax_c.set_xlabel("one-way delay [s]")
