@@ -59,13 +59,19 @@ def add_config_arguments(parser: argparse.ArgumentParser, whose: str = "") -> No
     )
 
 
-def add_method_argument(parser: argparse.ArgumentParser, default: str | None = None) -> None:
-    """``--method``, one of the registered methods (``common.control.methods``)."""
+def add_method_argument(
+    parser: argparse.ArgumentParser, default: str | None = None, unset: str = ""
+) -> None:
+    """``--method``, one of the registered methods (``common.control.methods``).
+
+    Args:
+        parser: The command's parser.
+        default: The method if the flag is not given (None: decided later, see ``unset``).
+        unset: What happens without the flag when ``default`` is None, for the help text.
+    """
+    said = default or unset or "the configuration's, smo: the paper"
     parser.add_argument(
-        "--method",
-        choices=method_names(),
-        default=default,
-        help=f"control method (default {default or 'the configuration, smo: the paper'})",
+        "--method", choices=method_names(), default=default, help=f"control method (default {said})"
     )
 
 

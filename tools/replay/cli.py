@@ -21,7 +21,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.errors import UserError
-from plumbing.cliargs import UserErrorParser, guarded, nonneg_float, positive_float
+from plumbing.cliargs import (
+    UserErrorParser,
+    add_method_argument,
+    guarded,
+    nonneg_float,
+    positive_float,
+)
 from plumbing.live import add_live_argument
 from tools.cli import format_summary
 from tools.replay.info import format_info, info
@@ -102,7 +108,7 @@ def build_parser() -> UserErrorParser:
 
     s = sub.add_parser("resim", help="re-simulate on the recorded delays")
     s.add_argument("files", nargs="+", metavar="FILE")
-    s.add_argument("--method", default=None, help="controller (default: the recorded one)")
+    add_method_argument(s, unset="the recorded one")
     s.add_argument("--out", required=True, metavar="DIR")
 
     s = sub.add_parser("recover", help="rebuild a cut-short file")
