@@ -32,8 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from common.control.methods import PASSIVITY_CHANNEL, PASSIVITY_OBSERVERS, method_names
-from common.control.methods import method as method_record
+from common.control.methods import PASSIVITY_CHANNEL, PASSIVITY_NONE, PASSIVITY_OBSERVERS, lookup
 
 # A run whose delay-aligned error ever exceeds this is called unstable. [rad]
 STABLE_MAX_ERROR_RAD = 0.2
@@ -393,7 +392,8 @@ def force_metrics(
         "rfob_error_rms_n": _rms(np.asarray(hat_err)),
         "passivity_min_j": math.nan,
     }
-    passivity = method_record(method).passivity if method in method_names() else ""
+    found = lookup(method)
+    passivity = found.passivity if found is not None else PASSIVITY_NONE
     if passivity == PASSIVITY_OBSERVERS:
         both = np.concatenate([passivity_m[np.isfinite(passivity_m)],
                                passivity_s[np.isfinite(passivity_s)]])  # fmt: skip

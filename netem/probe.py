@@ -21,6 +21,8 @@ from collections.abc import Iterator
 
 import zenoh
 
+from plumbing.zenoh_io import wait_for_relay
+
 PROBE = struct.Struct("<qq")  # seq, send time monotonic_ns
 
 
@@ -128,12 +130,8 @@ def wait_matched(*pubs: zenoh.Publisher, timeout_s: float = 10.0) -> bool:
     no route and is dropped. A receiver declared on the same session before the publishers
     is known to the relay by then (one link, declarations in order).
     """
-    t_end = time.monotonic() + timeout_s
-    while not all(p.matching_status.matching for p in pubs):
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.002)
-    return True
+    never = threading.Event()  # a test's wait ends by its timeout, not by a signal
+    return all(wait_for_relay(p, never, lambda: None, timeout_s) for p in pubs)
 
 
 class Receiver:

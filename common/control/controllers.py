@@ -714,7 +714,8 @@ def make_controller(
     Raises:
         UserError: unknown method, or P-like's damping condition violated.
     """
-    added = method_record(method).controller_class()
+    record = method_record(method)  # UserError for an unknown name
+    added = record.controller_class()
     gains = pd_gains(J_nom, omega_n_rad_s, zeta)
     smo = None
     if method in ("smo", "smo-dc", "smo-fr"):
@@ -734,7 +735,7 @@ def make_controller(
                 )
     history_len = max(2, round(smo_history_s / dt_s)) if method == "smo-dc" else 0
     contact = pd_gains(J_nom, contact_omega_n_rad_s, 1.0)
-    if method_record(method).needs_slave_model and model is None:
+    if record.needs_slave_model and model is None:
         raise UserError(f"{method} needs the slave's model")
     threshold, k_min, k_max, rate_m_s = surface_limits
     return (added or Controller)(

@@ -83,20 +83,24 @@ def force_methods() -> tuple[str, ...]:
     return tuple(m.name for m in REGISTRY if m.reflects_force)
 
 
+def lookup(name: str | None) -> Method | None:
+    """The record of method ``name``; None if none has that name (e.g. an old log's)."""
+    return next((m for m in REGISTRY if m.name == name), None)
+
+
 def method(name: str) -> Method:
     """The record of method ``name``.
 
     Raises:
         UserError: no method of that name.
     """
-    for m in REGISTRY:
-        if m.name == name:
-            return m
-    raise UserError(f"unknown method '{name}' (choose from {', '.join(method_names())})")
+    found = lookup(name)
+    if found is None:
+        raise UserError(f"unknown method '{name}' (choose from {', '.join(method_names())})")
+    return found
 
 
 def shows_force(environment: str, name: str | None) -> bool:
     """Whether a run has forces to report: an object to touch, or a force-reflecting method."""
-    return environment != "free" or (
-        name is not None and name in method_names() and method(name).reflects_force
-    )
+    found = lookup(name)
+    return environment != "free" or (found is not None and found.reflects_force)
