@@ -44,7 +44,16 @@ from common.channel.models import (
     delay_moments,
 )
 from common.channel.spec import profile_from_dict
-from common.metrics import GAP_SUMMARY_KEYS, delay_stats, is_stable, tracking_metrics
+from common.metrics import (
+    ERROR_KEYS,
+    GAP_SUMMARY_KEYS,
+    SETTLED_ERROR_RAD,
+    delay_stats,
+    hold_halves,
+    hold_min_s,
+    stability,
+    tracking_metrics,
+)
 from common.units import NS_PER_S
 
 #: Histogram bin width of realized delays [ns] (percentile resolution).
@@ -166,6 +175,8 @@ class TrackingCollector:
         m = np.full((n, 6), np.nan)
         m[seq] = mv
         stamps = np.frombuffer(self._m_stamp, dtype=np.int64)
+        stamp_by_seq = np.full(n, -1, dtype=np.int64)
+        stamp_by_seq[seq] = stamps
         s_stamp = np.frombuffer(self._s_stamp, dtype=np.int64)
         sv = np.frombuffer(self._s_vals, dtype=np.float64).reshape(-1, 6)
         s_cmd = np.frombuffer(self._s_cmd, dtype=np.float64)
@@ -188,6 +199,7 @@ class TrackingCollector:
             "x_m": m[:, 2:4],
             "p_est": m[:, 4:6],
             "master_stamp_ns": stamps,
+            "master_stamp_by_seq_ns": stamp_by_seq,
             "q_s": sv[win, 0:2],
             "x_s": sv[win, 2:4],
             "tau_s": sv[win, 4:6],
@@ -195,10 +207,23 @@ class TrackingCollector:
             "slave_stamp_ns": s_stamp[win],
         }
 
-    def result(self, finished: bool = True) -> dict[str, Any]:
-        """``tracking_metrics`` keys plus ``metrics_mode`` (``exact`` or ``streamed``)."""
+    def result(
+        self,
+        finished: bool = True,
+        *,
+        hold_start_s: float | None = None,
+        network_delay_s: float | None = None,
+    ) -> dict[str, Any]:
+        """``tracking_metrics`` keys plus ``metrics_mode`` (``exact`` or ``streamed``).
+
+        Args:
+            finished: False if the run stopped early (the simulator diverged).
+            hold_start_s: when the master's motion ended (None: no final hold). [s]
+            network_delay_s: the network's median one-way delay, master to slave (the
+                stations' clocks must agree: one host, or synchronized clocks). [s]
+        """
         if self._stream is not None:
-            out = self._stream.result(finished)
+            out = self._stream.result(finished, hold_start_s, network_delay_s)
             out["metrics_mode"] = "streamed"
             return out
         a = self.arrays()
@@ -215,6 +240,10 @@ class TrackingCollector:
             gap_m2s_ns=a["gap_m2s_ns"],
             gap_s2m_ns=a["gap_s2m_ns"],
             gap_threshold_ns=self.gap_threshold_ns,
+            hold_start_s=hold_start_s,
+            network_delay_s=network_delay_s,
+            master_stamp_ns=a["master_stamp_by_seq_ns"],
+            slave_stamp_ns=a["slave_stamp_ns"],
         )
         out["metrics_mode"] = "exact"
         return out
@@ -249,6 +278,8 @@ class _StreamedTracking:
     """Bounded-memory version of ``tracking_metrics`` (see :class:`TrackingCollector`)."""
 
     BLOCK = 4096
+    # Rows kept for the final hold's growth test (a longer hold is judged on its end).
+    RECENT_ROWS = 1 << 17
 
     def __init__(self, dt_s: float, ring: int) -> None:
         self.dt_s = dt_s
@@ -273,6 +304,10 @@ class _StreamedTracking:
         self.pos_last = -1.0  # the position of the last row whose playout moved
         self.pos_since = 0  # rows since then
         self._buf: list[list[Any]] = [[], [], [], [], []]
+        # the last rows' (aligned position, error, joint speed), for the final hold's test
+        self.recent: deque[tuple[float, float, float]] = deque(maxlen=self.RECENT_ROWS)
+        self.prev_q: tuple[float, float] | None = None
+        self.first_bad: int | None = None  # the first slave row with a non-finite position
 
     def master(self, seq: int, stamp_ns: int, vals: tuple[float, ...]) -> None:
         i = seq % self.R
@@ -357,15 +392,22 @@ class _StreamedTracking:
         q0, q1, x0, x1, t0, t1 = vals
         if self.slave_finite and not (math.isfinite(q0) and math.isfinite(q1)):
             self.slave_finite = False
+            self.first_bad = i
         b = self._buf
         b[4] += (t0, t1)
+        row_err = math.nan
         if j >= 0:
             m = self._at(j)
             if m is not None:
                 b[0] += (m[0] - q0, m[1] - q1)
                 b[2].append(math.hypot(m[2] - x0, m[3] - x1))
                 b[3] += (m[4] - q0, m[5] - q1)
-                self.last_aligned = max(abs(m[0] - q0), abs(m[1] - q1))
+                row_err = max(abs(m[0] - q0), abs(m[1] - q1))
+                self.last_aligned = row_err
+        prev = self.prev_q
+        speed = 0.0 if prev is None else max(abs(q0 - prev[0]), abs(q1 - prev[1])) / self.dt_s
+        self.prev_q = (q0, q1)
+        self.recent.append((j, row_err, speed))
         if not no_command:
             self.started = True
         elif self.started:
@@ -387,7 +429,12 @@ class _StreamedTracking:
                 acc.add(np.asarray(rows, dtype=np.float64))
         self._buf = [[], [], [], [], []]
 
-    def result(self, finished: bool) -> dict[str, Any]:
+    def result(
+        self,
+        finished: bool,
+        hold_start_s: float | None = None,
+        network_delay_s: float | None = None,
+    ) -> dict[str, Any]:
         self._drain(final=True)
         self._flush()
         n_q_m = self.max_seq + 1
@@ -398,9 +445,23 @@ class _StreamedTracking:
         al = self.aligned
         aligned_max = (math.nan if al.any_nan else al.max_abs) if al.count else math.nan
         final_aligned = self.last_aligned if al.count else math.nan
-        return {
+        halves = None
+        if hold_start_s is not None and math.isfinite(hold_start_s) and self.recent:
+            rec = np.asarray(self.recent, dtype=np.float64)
+            in_hold = (rec[:, 0] >= 0) & (rec[:, 0] * self.dt_s >= hold_start_s)
+            min_s = hold_min_s(network_delay_s)
+            halves = hold_halves(rec[:, 1], rec[:, 2], in_hold, self.dt_s, min_s)
+        stable, basis = stability(finished, finite, aligned_max, final_aligned, halves)
+        diverged_at = (
+            self.M * self.dt_s
+            if not finished
+            else (self.first_bad * self.dt_s if self.first_bad is not None else None)
+        )
+        out = {
             "delay_aligned_rms_rad": al.rms(),
             "delay_aligned_max_rad": aligned_max,
+            # needs the whole run's rows and the median delay (exact mode)
+            "network_aligned_rms_rad": None,
             "raw_rms_rad": self.raw.rms(),
             "final_error_rad": final,
             "final_aligned_error_rad": final_aligned,
@@ -408,12 +469,18 @@ class _StreamedTracking:
             "prediction_rms_rad": self.pred.rms(),
             "effort_rms_nm": self.effort.rms(),
             "hold_s": self.holds * self.dt_s,
-            "stable": is_stable(finished, finite, aligned_max, final_aligned),
+            "stable": stable,
+            "settled": bool(stable and final < SETTLED_ERROR_RAD),
+            "stability": basis,
+            "diverged_at_s": diverged_at,
             "sim_duration_s": self.M * self.dt_s,
             "unaligned_rows": self.unaligned,
             # the gaps need the whole run's rows (exact mode)
             **dict.fromkeys(GAP_SUMMARY_KEYS),
         }
+        if diverged_at is not None:
+            out.update(dict.fromkeys(ERROR_KEYS))
+        return out
 
 
 # --------------------------------------------------------------------------- delays

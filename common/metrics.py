@@ -19,10 +19,22 @@ Definitions (both joints pooled; RMS = sqrt(mean of squares)):
   measurement for pd and plike) against the position the slave had when it applied ``j``.
 * ``effort_rms_nm``: RMS of the slave motor torque.
 * ``hold_s``: time the slave's watchdog held position after the first command.
-* ``stable``: the run finished, all states are finite, the delay-aligned error never
-  exceeded ``STABLE_MAX_ERROR_RAD`` and the final delay-aligned error is below
-  ``STABLE_FINAL_ERROR_RAD``: the slave followed the master all along and ended where the
-  master was.
+* ``network_aligned_rms_rad``: ``q_m(t - d) - q_s(t)`` with ``d`` the network's median
+  one-way delay (master to slave) only: the lag a user feels, the playout's wait included
+  (``delay_aligned_*`` leave the wait out: they isolate the loop).
+* ``stable`` (:func:`stability`): the run finished, its states are finite, the delay-aligned
+  error stayed under ``BOUNDED_ERROR_RAD``, and over the final hold (the slave applying the
+  commands sent after the master's motion ended) the motion does not grow: the second
+  half's peak joint speed is under ``GROWTH_SPEED_FLOOR_RAD_S`` (at rest: with the master
+  still, the error cannot grow without motion; it may settle onto an offset), or it is at
+  most ``DECAY_SPEED_RATIO`` times the first half's and the second half's peak error at
+  most ``GROWTH_ERROR_TOLERANCE`` times the first half's (or under
+  ``GROWTH_ERROR_FLOOR_RAD``). A run whose final hold is shorter than ``HOLD_MIN_S`` or
+  than ``HOLD_MIN_ROUND_TRIPS`` network round trips falls back on the bounds
+  ``STABLE_MAX_ERROR_RAD`` and ``STABLE_FINAL_ERROR_RAD`` (``stability.basis`` says which).
+* ``settled``: stable, and the final error is under ``SETTLED_ERROR_RAD``.
+* ``diverged_at_s``: when a run diverged (it stopped early, or its states became
+  non-finite); the tracking errors are then null.
 """
 
 from __future__ import annotations
@@ -34,14 +46,45 @@ import numpy as np
 
 from common.control.methods import PASSIVITY_CHANNEL, PASSIVITY_NONE, PASSIVITY_OBSERVERS, lookup
 
-# A run whose delay-aligned error ever exceeds this is called unstable. [rad]
+# stable: the delay-aligned error stays under this (the slave is nowhere near the master
+# beyond it: at a joint limit, or on another branch of the linkage). [rad]
+BOUNDED_ERROR_RAD = 1.0
+# The final hold must be this long for the growth test (otherwise the bounds below) ... [s]
+HOLD_MIN_S = 1.0
+# ... and this many network round trips (each half spans one at least: a delayed loop's
+# slowest modes have periods of about a round trip). [-]
+HOLD_MIN_ROUND_TRIPS = 2.0
+# Growth: the second half's peak error above this times the first half's ... [-]
+GROWTH_ERROR_TOLERANCE = 1.01
+# ... and above this floor (a settled run's numerical noise is not growth). [rad]
+GROWTH_ERROR_FLOOR_RAD = 1e-4
+# Decay: the second half's peak joint speed at most this times the first half's ... [-]
+DECAY_SPEED_RATIO = 0.98
+# ... or under this floor (a slave at rest). [rad/s]
+GROWTH_SPEED_FLOOR_RAD_S = 1e-3
+# Without a final hold: the delay-aligned error never exceeds this ... [rad]
 STABLE_MAX_ERROR_RAD = 0.2
-# ... or whose final delay-aligned error exceeds this. [rad]
+# ... and the final delay-aligned error is under this. [rad]
 STABLE_FINAL_ERROR_RAD = 0.05
+# settled: the final error is under this. [rad]
+SETTLED_ERROR_RAD = 1e-3
+# The tracking errors, null in a run that diverged.
+ERROR_KEYS = (
+    "delay_aligned_rms_rad",
+    "delay_aligned_max_rad",
+    "network_aligned_rms_rad",
+    "raw_rms_rad",
+    "final_error_rad",
+    "final_aligned_error_rad",
+    "path_error_rms_m",
+    "prediction_rms_rad",
+)
 
 SUMMARY_KEYS = (
     "delay_aligned_rms_rad",
     "delay_aligned_max_rad",
+    "network_aligned_rms_rad",
+    "effective_rtt_s",
     "raw_rms_rad",
     "final_error_rad",
     "final_aligned_error_rad",
@@ -50,6 +93,8 @@ SUMMARY_KEYS = (
     "effort_rms_nm",
     "hold_s",
     "stable",
+    "settled",
+    "diverged_at_s",
     "excursion_max_m",
     "recovery_s",
     "sim_duration_s",
@@ -86,14 +131,124 @@ def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(a * a))) if a.size else math.nan
 
 
-def is_stable(finished: bool, finite: bool, aligned_max: float, final_aligned: float) -> bool:
-    """The ``stable`` verdict (module docstring)."""
-    return bool(
-        finished
-        and finite
-        and aligned_max < STABLE_MAX_ERROR_RAD
-        and final_aligned < STABLE_FINAL_ERROR_RAD
-    )
+def hold_halves(
+    err: np.ndarray, speed: np.ndarray, in_hold: np.ndarray, dt_s: float, min_s: float = HOLD_MIN_S
+) -> dict[str, list[float]] | None:
+    """Peak error and peak joint speed in the two halves of the final hold.
+
+    Args:
+        err: delay-aligned error by slave period (max over joints; NaN: none). [rad]
+        speed: joint speed by slave period (max over joints). [rad/s]
+        in_hold: the periods of the final hold.
+        dt_s: loop period. [s]
+        min_s: the shortest hold that can be judged (:func:`hold_min_s`). [s]
+
+    Returns:
+        ``{"error_rad": [first, second], "speed_rad_s": [first, second]}``, or None if the
+        hold is shorter than ``min_s``.
+    """
+    idx = np.flatnonzero(in_hold)
+    if idx.size < max(2, round(min_s / dt_s)):
+        return None
+    h = idx.size // 2
+
+    def peak(a: np.ndarray) -> float:
+        # a period without a master row to compare with (a log that lost it) is left out;
+        # non-finite positions make the run unstable before this test
+        a = a[np.isfinite(a)]
+        return float(np.max(a)) if a.size else math.nan
+
+    return {
+        "error_rad": [peak(err[idx[:h]]), peak(err[idx[h:]])],
+        "speed_rad_s": [peak(speed[idx[:h]]), peak(speed[idx[h:]])],
+    }
+
+
+def hold_min_s(network_delay_s: float | None) -> float:
+    """The shortest final hold the growth test judges. [s]
+
+    ``HOLD_MIN_S``, and ``HOLD_MIN_ROUND_TRIPS`` round trips of the network (twice its
+    one-way median).
+    """
+    if network_delay_s is None or not math.isfinite(network_delay_s):
+        return HOLD_MIN_S
+    return max(HOLD_MIN_S, HOLD_MIN_ROUND_TRIPS * 2.0 * network_delay_s)
+
+
+def grows(halves: dict[str, list[float]]) -> bool:
+    """Whether the motion over the final hold grows, or fails to die out (module docstring)."""
+    e1, e2 = halves["error_rad"]
+    v1, v2 = halves["speed_rad_s"]
+    moving = not v2 <= GROWTH_SPEED_FLOOR_RAD_S
+    # a slave at rest in the second half may approach a steady offset from below: that is
+    # settling, not growth (with the master still, the error cannot grow without motion)
+    error_grows = moving and not e2 <= max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)
+    speed_stays = moving and not v2 <= DECAY_SPEED_RATIO * v1
+    return bool(error_grows or speed_stays)
+
+
+def stability(
+    finished: bool,
+    finite: bool,
+    aligned_max: float,
+    final_aligned: float,
+    halves: dict[str, list[float]] | None,
+) -> tuple[bool, dict[str, Any]]:
+    """The ``stable`` verdict (module docstring) and what it rests on.
+
+    Returns:
+        ``(stable, stability)``; ``stability`` holds ``basis`` (``"hold"``: the growth test
+        over the final hold; ``"bounds"``: no final hold, the error bounds) and the halves'
+        peaks.
+    """
+    bounded = bool(finished and finite and aligned_max < BOUNDED_ERROR_RAD)
+    if halves is None:
+        within = aligned_max < STABLE_MAX_ERROR_RAD and final_aligned < STABLE_FINAL_ERROR_RAD
+        return bool(bounded and within), {"basis": "bounds"}
+    return bool(bounded and not grows(halves)), {"basis": "hold", **halves}
+
+
+def joint_speed(q: np.ndarray, dt_s: float) -> np.ndarray:
+    """Largest joint speed by period, from position differences (0 at the first). [rad/s]"""
+    out = np.zeros(len(q))
+    if len(q) > 1:
+        out[1:] = np.max(np.abs(np.diff(q, axis=0)), axis=1) / dt_s
+    return out
+
+
+def network_positions(
+    n_master: int,
+    slave_stamp_ns: np.ndarray,
+    master_stamp_ns: np.ndarray | None,
+    dt_s: float,
+    delay_s: float | None,
+) -> np.ndarray:
+    """The master position (fractional seq) ``delay_s`` before each slave period (-1: none).
+
+    Args:
+        n_master: master rows (seq 0 .. n_master - 1).
+        slave_stamp_ns: time of each slave period. [ns]
+        master_stamp_ns: time of each master seq (-1: missing); None: seq k at ``k * dt``
+            and the slave's periods on the same clock (the simulator). [ns]
+        dt_s: loop period. [s]
+        delay_s: the network's median one-way delay, master to slave; None: unknown. [s]
+    """
+    out = np.full(len(slave_stamp_ns), -1.0)
+    if delay_s is None or not math.isfinite(delay_s) or n_master == 0:
+        return out
+    if master_stamp_ns is None:
+        master_stamp_ns = np.arange(n_master, dtype=np.int64) * round(dt_s * 1e9)
+    have = np.flatnonzero(master_stamp_ns >= 0)
+    if have.size < 2:
+        return out
+    t0 = int(master_stamp_ns[have[0]])
+    # relative integers first: absolute stamps lose nanoseconds in a float
+    xp = (master_stamp_ns[have] - t0).astype(np.float64)
+    x = (np.asarray(slave_stamp_ns, dtype=np.int64) - t0).astype(np.float64) - delay_s * 1e9
+    pos = np.interp(x, xp, have.astype(np.float64))
+    inside = (x >= xp[0]) & (x <= xp[-1])
+    out[inside] = pos[inside]
+    return out
 
 
 def at_position(values: np.ndarray, pos: np.ndarray) -> np.ndarray:
@@ -144,6 +299,10 @@ def tracking_metrics(
     gap_m2s_ns: np.ndarray | None = None,
     gap_s2m_ns: np.ndarray | None = None,
     gap_threshold_ns: int = 20_000_000,
+    hold_start_s: float | None = None,
+    network_delay_s: float | None = None,
+    master_stamp_ns: np.ndarray | None = None,
+    slave_stamp_ns: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Summary metrics.
 
@@ -162,6 +321,13 @@ def tracking_metrics(
             ``gap_ns``), (M,); None: the gap keys are null. [ns]
         gap_s2m_ns: the master's feedback playout hold by master period. [ns]
         gap_threshold_ns: a hold at least this long is a gap (``receiver.reanchor_gap_s``).
+        hold_start_s: when the master's motion ended (the reference's ``motion_end_s``);
+            None: no final hold (``stable`` by the bounds).
+        network_delay_s: the network's median one-way delay, master to slave (None: the
+            network-aligned error is null). [s]
+        master_stamp_ns: time of each master seq (-1: missing); None: seq k at ``k * dt``
+            (the simulator). [ns]
+        slave_stamp_ns: time of each slave period; None: period i at ``i * dt``. [ns]
 
     Returns:
         A dict with :data:`SUMMARY_KEYS` but ``wall_s`` (the caller adds it).
@@ -174,6 +340,10 @@ def tracking_metrics(
     e_raw = q_m[:n_common] - q_s[:n_common]
     path = np.hypot(*(at_position(x_m, pos) - x_s[valid]).T) if pos.size else np.array([])
     pred = at_position(p_est, pos) - q_s[valid]
+    if slave_stamp_ns is None:
+        slave_stamp_ns = np.arange(len(q_s), dtype=np.int64) * round(dt_s * 1e9)
+    net = network_positions(len(q_m), slave_stamp_ns, master_stamp_ns, dt_s, network_delay_s)
+    e_net = at_position(q_m, net[net >= 0]) - q_s[net >= 0]
     finite = bool(np.isfinite(q_s).all() and np.isfinite(q_m).all())
     aligned_max = float(np.max(np.abs(e_aligned))) if e_aligned.size else math.nan
     final_aligned = float(np.max(np.abs(e_aligned[-1]))) if e_aligned.size else math.nan
@@ -187,9 +357,21 @@ def tracking_metrics(
         dt_s, err, x_s, gap_m2s_ns, gap_s2m_ns, gap_threshold_ns,
         int(started[0]) if started.size else len(q_s),
     )  # fmt: skip
-    return {
+    halves = None
+    if hold_start_s is not None and math.isfinite(hold_start_s):
+        in_hold = valid.copy()
+        in_hold[valid] = pos * dt_s >= hold_start_s
+        speed = joint_speed(q_s, dt_s)
+        halves = hold_halves(err, speed, in_hold, dt_s, hold_min_s(network_delay_s))
+    stable, basis = stability(finished, finite, aligned_max, final_aligned, halves)
+    bad_rows = np.flatnonzero(~np.isfinite(q_s).all(axis=1)) if len(q_s) else np.array([])
+    diverged_at = (
+        len(q_s) * dt_s if not finished else (float(bad_rows[0]) * dt_s if bad_rows.size else None)
+    )
+    out = {
         "delay_aligned_rms_rad": _rms(e_aligned),
         "delay_aligned_max_rad": aligned_max,
+        "network_aligned_rms_rad": _rms(e_net) if e_net.size else math.nan,
         "raw_rms_rad": _rms(e_raw),
         "final_error_rad": final,
         "final_aligned_error_rad": final_aligned,
@@ -197,10 +379,16 @@ def tracking_metrics(
         "prediction_rms_rad": _rms(pred),
         "effort_rms_nm": _rms(tau_s),
         "hold_s": hold * dt_s,
-        "stable": is_stable(finished, finite, aligned_max, final_aligned),
+        "stable": stable,
+        "settled": bool(stable and final < SETTLED_ERROR_RAD),
+        "stability": basis,
+        "diverged_at_s": diverged_at,
         "sim_duration_s": len(q_s) * dt_s,
         **gaps,
     }
+    if diverged_at is not None:
+        out.update(dict.fromkeys(ERROR_KEYS))
+    return out
 
 
 def gap_runs(gap_ns: np.ndarray, threshold_ns: int, first: int = 0) -> list[tuple[int, int]]:
@@ -321,7 +509,7 @@ def _farthest(x: np.ndarray, x0: np.ndarray) -> float:
 # A contact is a force on the slave's handle above this. [N]
 CONTACT_N = 0.05
 # With an object: a stable run stays out of it by less than this. [m]
-STABLE_PENETRATION_M = 0.05
+STABLE_PENETRATION_M = 0.02
 
 
 def force_metrics(
@@ -408,18 +596,23 @@ def force_metrics(
 def contact_stable(tracking: dict[str, Any], force: dict[str, Any], finished: bool) -> bool:
     """``stable`` with an object.
 
-    The run finished, its states are finite (the tracking verdict's 0.2 rad bound is for
-    free space: in contact the master may stand deeper than the slave), it ended where the
-    master was, did not bounce off in the second half of the press's hold (an impact may
-    bounce; a sustained bounce is an unstable contact), and stayed out of the object by
-    less than ``STABLE_PENETRATION_M``.
+    The run finished, its states are finite, its motion does not grow over the final hold
+    (:func:`grows`; without a final hold, it ended within ``STABLE_FINAL_ERROR_RAD`` of the
+    master; the free-space error bound is left out: in contact the master may stand deeper
+    than the slave), it did not bounce off in the second half of the press's hold (an
+    impact may bounce; a sustained bounce is an unstable contact), and it stayed out of the
+    object by less than ``STABLE_PENETRATION_M``.
     """
-    final = tracking.get("final_aligned_error_rad", math.nan)
+    aligned_max = tracking.get("delay_aligned_max_rad")
+    final = tracking.get("final_aligned_error_rad")
+    if aligned_max is None or final is None or not math.isfinite(aligned_max):
+        return False
+    basis = tracking.get("stability") or {}
+    quiet = not grows(basis) if basis.get("basis") == "hold" else final < STABLE_FINAL_ERROR_RAD
     pen = force.get("penetration_max_m", math.nan)
     return bool(
         finished
-        and math.isfinite(tracking.get("delay_aligned_max_rad", math.nan))
-        and final < STABLE_FINAL_ERROR_RAD
+        and quiet
         and force.get("contact_losses_late", 1) == 0
         and (pen < STABLE_PENETRATION_M or not math.isfinite(pen))
     )

@@ -10,6 +10,7 @@ reads it from there.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from common.channel.spec import format_spec
@@ -63,6 +64,7 @@ def assemble(
     force: dict[str, Any] | None,
     config: Any,
     finished: bool,
+    network_delay_s: dict[str, float | None],
 ) -> dict[str, Any]:
     """The summary's shared part, from the simulator's arrays and from a log's alike.
 
@@ -72,14 +74,19 @@ def assemble(
         force: :func:`common.metrics.force_metrics` of the run (None: not known).
         config: The run's configuration (None: not known; no force verdict then).
         finished: The run reached its end (not stopped early).
+        network_delay_s: The network's median one-way delay by direction (``m2s``,
+            ``s2m``; None: unknown). [s]
 
     Returns:
-        ``tracking`` plus the playout keys and, where known, the force keys and the
-        environment; with an object, the press target and ``stable`` by
+        ``tracking`` plus the playout keys, ``network_delay_s`` and ``effective_rtt_s``
+        (the network's round trip plus both playouts' mean wait) and, where known, the
+        force keys and the environment; with an object, the press target and ``stable`` by
         :func:`common.metrics.contact_stable` instead of the free-space verdict.
     """
     summary = dict(tracking)
     summary.update(playout_keys(*playout))
+    summary["network_delay_s"] = dict(network_delay_s)
+    summary["effective_rtt_s"] = effective_rtt_s(network_delay_s, summary["added_delay_s"])
     if force is not None and config is not None:
         summary.update(force, environment=config.environment.kind)
         if config.environment.kind != "free":
@@ -88,10 +95,32 @@ def assemble(
     return summary
 
 
+def effective_rtt_s(
+    network_delay_s: dict[str, float | None], added_delay_s: dict[str, float]
+) -> float:
+    """The round trip a user feels: both networks' median delays plus both playouts' waits.
+
+    NaN if any part is unknown. [s]
+    """
+    parts = [network_delay_s.get(d) for d in ("m2s", "s2m")]
+    parts += [added_delay_s.get(d) for d in ("m2s", "s2m")]
+    if any(p is None or not math.isfinite(p) for p in parts):
+        return math.nan
+    return float(sum(parts))
+
+
+def hold_start_s(reference: Any) -> float | None:
+    """When a reference's final hold starts (None: it has none). [s]"""
+    end = getattr(reference, "motion_end_s", None)
+    return float(end) if end is not None and math.isfinite(end) else None
+
+
 def summarize(result: SimResult) -> dict[str, Any]:
     """The ``teleop-sim`` summary: tracking metrics, delays, run description."""
     log = result.log
     m, s = log.master, log.slave
+    facts = simulator_facts(result)
+    network = {d: facts[f"{d}_delay"].get("p50_s") for d in ("m2s", "s2m")}
     summary = tracking_metrics(
         dt_s=log.dt_s,
         q_m=m.q_rad,
@@ -105,6 +134,8 @@ def summarize(result: SimResult) -> dict[str, Any]:
         gap_m2s_ns=s.playout_gap_ns,
         gap_s2m_ns=m.playout_gap_ns,
         gap_threshold_ns=round(result.config.receiver.reanchor_gap_s * 1e9),
+        hold_start_s=hold_start_s(result.reference),
+        network_delay_s=network["m2s"],
     )
     cfg = result.config
     specs = {"m2s": format_spec(result.profiles[0]), "s2m": format_spec(result.profiles[1])}
@@ -112,7 +143,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
         wall_s=result.wall_s,
         **run_identity(cfg, specs),
         realtime_factor=summary["sim_duration_s"] / result.wall_s if result.wall_s > 0 else None,
-        **simulator_facts(result),
+        **facts,
         rejected_commands=log.rejected_commands,
     )
     force = force_metrics(
@@ -132,5 +163,12 @@ def summarize(result: SimResult) -> dict[str, Any]:
         playout_summary(log.s2m_playout, log.dt_s),
     )
     return json_safe(
-        assemble(summary, playout=playout, force=force, config=cfg, finished=not log.diverged)
+        assemble(
+            summary,
+            playout=playout,
+            force=force,
+            config=cfg,
+            finished=not log.diverged,
+            network_delay_s=network,
+        )
     )

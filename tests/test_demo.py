@@ -63,6 +63,23 @@ def test_demo_tracks_like_the_simulator(tmp_path):
         err = np.abs(np.diff(np.asarray(stamps, dtype=np.int64)) - 1_000_000)
         from_log = float(np.mean(err <= 500_000))
         assert abs(summary["loop_within_tolerance_fraction"][role] - from_log) < 0.01, role
+    # the lag a user feels, from the stations' logs and from the simulator on the delays
+    # those logs recorded (teleop-replay resim): the same within 10 %
+    resim = replay_resim(out)
+    for key in ("network_aligned_rms_rad", "effective_rtt_s"):
+        assert summary[key] == pytest.approx(resim[key], rel=0.1), key
+    assert summary["network_aligned_rms_rad"] > summary["delay_aligned_rms_rad"]
+
+
+def replay_resim(out: Path) -> dict:
+    """``teleop-replay resim`` on a demo's three logs; returns its ``summary.json``."""
+    logs = [str(out / f"{n}.mcap") for n in ("master", "slave", "relay")]
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.replay.cli", "resim", "--out", str(out / "resim"), *logs],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "resim" / "summary.json").read_text())
 
 
 def reanchor_gaps_s(log: Path, topic: str) -> list[float]:
@@ -96,13 +113,7 @@ def test_demo_under_a_profile_change_tracks_like_the_simulator_on_its_trace(tmp_
         assert len([g for g in gaps if g >= 0.3]) == 1, gaps
     assert summary["stable"]
     assert summary["final_error_rad"] < 1e-3
-    logs = [str(out / f"{n}.mcap") for n in ("master", "slave", "relay")]
-    r = subprocess.run(
-        [sys.executable, "-m", "tools.replay.cli", "resim", "--out", str(out / "resim"), *logs],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    sim = json.loads((out / "resim" / "summary.json").read_text())
+    sim = replay_resim(out)
     # the resim sees the delays the relay recorded: the step, and a stall only if the relay had it
     assert 1 <= sim["playout"]["m2s"]["reanchors"] <= summary["playout"]["m2s"]["reanchors"]
     assert summary["delay_aligned_rms_rad"] <= 2.0 * sim["delay_aligned_rms_rad"]

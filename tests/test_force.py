@@ -153,9 +153,10 @@ def test_wave_impedance_is_per_joint_so_a_light_joint_is_not_overdamped():
     """SCARA: one wave impedance for both joints (the heavy joint's, 26 times the light
     one's) made the light master joint's rendered damper unstable at 1 kHz (104 N RMS of
     displayed force in free space); per joint it is a wave teleoperator's drag."""
-    cfg = resolve(None, [], method="wave", robot="scara")
+    # the wave master drifts back for longer than the default 6 s hold: 36 s of hold to judge
+    cfg = resolve(None, ["reference.hold_s=36"], method="wave", robot="scara")
     s = summarize(run(cfg, *load_profiles(PAPER)))
-    assert s["stable"]
+    assert s["stable"], s["stability"]
     assert s["force_error_rms_n"] < 20.0
 
 

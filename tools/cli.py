@@ -10,7 +10,7 @@ from common.channel.models import ChannelProfile
 from common.channel.spec import DIRECTIONS
 from common.control.methods import shows_force
 from common.errors import UserError
-from common.metrics import FORCE_SUMMARY_KEYS, SUMMARY_KEYS
+from common.metrics import ERROR_KEYS, FORCE_SUMMARY_KEYS, SUMMARY_KEYS
 from plumbing.files import load_profiles
 
 PAPER_DELAY = "gaussian:0.5,0.025"
@@ -76,6 +76,14 @@ def format_summary(summary: dict[str, Any]) -> str:
     if shows_force(summary.get("environment", "free"), summary.get("method")):
         keys = (*keys, *FORCE_SUMMARY_KEYS)
     for key in keys:
-        v = summary.get(key)
-        lines.append(f"{key:24s} {v:.6g}" if isinstance(v, float) else f"{key:24s} {v}")
+        lines.append(f"{key:24s} {summary_cell(summary, key, '.6g')}")
     return "\n".join(lines)
+
+
+def summary_cell(summary: dict[str, Any], key: str, number_format: str) -> str:
+    """One summary value as text; a diverged run's tracking errors say when it diverged."""
+    v = summary.get(key)
+    diverged_at = summary.get("diverged_at_s")
+    if v is None and key in ERROR_KEYS and diverged_at is not None:
+        return f"diverged at t = {diverged_at:.2f} s"
+    return format(v, number_format) if isinstance(v, float) else str(v)

@@ -32,7 +32,7 @@ from plumbing.cliargs import (
     positive_int,
 )
 from plumbing.files import load_config
-from tools.cli import add_delay_arguments, resolve_profiles
+from tools.cli import add_delay_arguments, resolve_profiles, summary_cell
 
 PROG = "teleop-compare"
 COLUMNS = ("robot", "method", *SUMMARY_KEYS)
@@ -123,10 +123,7 @@ def format_table(rows: list[dict[str, Any]], columns: Sequence[str] = TABLE_COLU
     """Markdown table of the comparison."""
     out = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
-        cells = []
-        for c in columns:
-            v = row.get(c)
-            cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
+        cells = [summary_cell(row, c, ".3g") for c in columns]
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 

@@ -353,6 +353,10 @@ def format_table(rows: list[dict]) -> str:
             if not here or any(r.get("error") for r in here):
                 cells.append("error")
                 continue
+            diverged = [r["diverged_at_s"] for r in here if r.get("diverged_at_s") is not None]
+            if diverged:
+                cells.append(f"diverged at t = {min(diverged):.2f} s **U**")
+                continue
             text = " / ".join(
                 f"{worst(here, k):.3g}"
                 for k in ("delay_aligned_rms_rad", "delay_aligned_max_rad", "final_error_rad")
@@ -361,8 +365,35 @@ def format_table(rows: list[dict]) -> str:
                 text += " **U**"
             cells.append(text)
         lines.append(f"| `{d}` | " + " | ".join(cells) + " |")
+    lines += ["", lag_table(rows, methods, delays)]
     if any(r.get("gaps.m2s") or r.get("gaps.s2m") for r in rows):
         lines += ["", gap_table(rows, methods, delays)]
+    return "\n".join(lines)
+
+
+def lag_table(rows: list[dict], methods: list[str], delays: list[str]) -> str:
+    """Profiles x methods, worst over the seeds: the lag a user feels.
+
+    ``network_aligned_rms_rad`` [mrad] (the slave against the master shifted by the
+    network's median delay only: the playout's wait counts) and ``effective_rtt_s`` [s]
+    (the network's round trip plus both playouts' waits).
+    """
+    lines = [
+        "| profile (network-aligned RMS [mrad], effective RTT [s]) | "
+        + " | ".join(methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]  # fmt: skip
+    for d in delays:
+        cells = []
+        for m in methods:
+            here = [r for r in rows if r["method"] == m and r["delay"] == d and not r.get("error")]
+            net = [r.get("network_aligned_rms_rad") for r in here]
+            rtt = [r.get("effective_rtt_s") for r in here]
+            if not here or any(not isinstance(v, float) for v in net + rtt):
+                cells.append("-")
+                continue
+            cells.append(f"{max(net) * 1e3:.3g}, {max(rtt):.3g} s")
+        lines.append(f"| `{d}` | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

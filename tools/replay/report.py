@@ -39,7 +39,7 @@ from common.metrics import (
     playout_summary,
 )
 from common.station.build import device_robot, reference_from_config
-from common.summary import SIM_FACTS_RECORD, assemble, run_identity
+from common.summary import SIM_FACTS_RECORD, assemble, hold_start_s, run_identity
 from plumbing.logread import decode_record
 from tools.replay.reading import (
     NS_PER_S,
@@ -231,6 +231,25 @@ def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, An
     )  # fmt: skip
 
 
+def network_delays(
+    facts: dict[str, Any], delays: dict[str, an.DelayAccumulator]
+) -> dict[str, float | None]:
+    """The network's median one-way delay by direction. [s]
+
+    A simulator log: the median of the delays the simulator drew (its ``sim_result``
+    record), as ``teleop-sim`` reports it; a stations' log: the median of the realized
+    delays, from each message's send stamp to its arrival at the other station.
+    """
+    out: dict[str, float | None] = {}
+    for d in ("m2s", "s2m"):
+        drawn = facts.get(f"{d}_delay")
+        if isinstance(drawn, dict):
+            out[d] = drawn.get("p50_s")
+        else:
+            out[d] = delays[d].stats().get("percentiles_s", {}).get("p50")
+    return out
+
+
 def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any]:
     """``summary.json``: the ``teleop-sim`` keys plus delays, loop timing and read status."""
     config = acc["config"]
@@ -254,9 +273,15 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
     force = None
     if config is not None and acc["force_s"]:
         force = log_force_metrics(config, acc["force_m"], acc["force_s"])
+    network = network_delays(facts, acc["delays"])
+    hold = None
+    if config is not None:
+        hold = hold_start_s(reference_from_config(config, device_robot(config, "master")))
+    tracking = collector.result(finished, hold_start_s=hold, network_delay_s=network["m2s"])
     summary = assemble(
-        collector.result(finished), playout=playout, force=force, config=config, finished=finished
-    )
+        tracking, playout=playout, force=force, config=config, finished=finished,
+        network_delay_s=network,
+    )  # fmt: skip
     wall = None
     for lf in logs:
         w = lf.metadata.get("run", {}).get("wall_s")
