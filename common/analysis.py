@@ -49,8 +49,8 @@ from common.metrics import (
     GAP_SUMMARY_KEYS,
     SETTLED_ERROR_RAD,
     delay_stats,
-    hold_halves,
     hold_min_s,
+    hold_thirds,
     stability,
     tracking_metrics,
 )
@@ -445,13 +445,13 @@ class _StreamedTracking:
         al = self.aligned
         aligned_max = (math.nan if al.any_nan else al.max_abs) if al.count else math.nan
         final_aligned = self.last_aligned if al.count else math.nan
-        halves = None
+        thirds = None
         if hold_start_s is not None and math.isfinite(hold_start_s) and self.recent:
             rec = np.asarray(self.recent, dtype=np.float64)
             in_hold = (rec[:, 0] >= 0) & (rec[:, 0] * self.dt_s >= hold_start_s)
             min_s = hold_min_s(network_delay_s)
-            halves = hold_halves(rec[:, 1], rec[:, 2], in_hold, self.dt_s, min_s)
-        stable, basis = stability(finished, finite, aligned_max, final_aligned, halves)
+            thirds = hold_thirds(rec[:, 1], rec[:, 2], in_hold, self.dt_s, min_s)
+        stable, basis = stability(finished, finite, aligned_max, final_aligned, thirds)
         diverged_at = (
             self.M * self.dt_s
             if not finished

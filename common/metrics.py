@@ -24,13 +24,9 @@ Definitions (both joints pooled; RMS = sqrt(mean of squares)):
   (``delay_aligned_*`` leave the wait out: they isolate the loop).
 * ``stable`` (:func:`stability`): the run finished, its states are finite, the delay-aligned
   error stayed under ``BOUNDED_ERROR_RAD``, and over the final hold (the slave applying the
-  commands sent after the master's motion ended) the motion does not grow: the second
-  half's peak joint speed is under ``GROWTH_SPEED_FLOOR_RAD_S`` (at rest: with the master
-  still, the error cannot grow without motion; it may settle onto an offset), or it is at
-  most ``DECAY_SPEED_RATIO`` times the first half's and the second half's peak error at
-  most ``GROWTH_ERROR_TOLERANCE`` times the first half's (or under
-  ``GROWTH_ERROR_FLOOR_RAD``). A run whose final hold is shorter than ``HOLD_MIN_S`` or
-  than ``HOLD_MIN_ROUND_TRIPS`` network round trips falls back on the bounds
+  commands sent after the master's motion ended, in thirds) the motion does not grow
+  (:func:`grows`). A run whose final hold is shorter than ``HOLD_MIN_S`` or than
+  ``HOLD_MIN_ROUND_TRIPS`` network round trips falls back on the bounds
   ``STABLE_MAX_ERROR_RAD`` and ``STABLE_FINAL_ERROR_RAD`` (``stability.basis`` says which).
 * ``settled``: stable, and the final error is under ``SETTLED_ERROR_RAD``.
 * ``diverged_at_s``: when a run diverged (it stopped early, or its states became
@@ -51,16 +47,17 @@ from common.control.methods import PASSIVITY_CHANNEL, PASSIVITY_NONE, PASSIVITY_
 BOUNDED_ERROR_RAD = 1.0
 # The final hold must be this long for the growth test (otherwise the bounds below) ... [s]
 HOLD_MIN_S = 1.0
-# ... and this many network round trips (each half spans one at least: a delayed loop's
-# slowest modes have periods of about a round trip). [-]
-HOLD_MIN_ROUND_TRIPS = 2.0
-# Growth: the second half's peak error above this times the first half's ... [-]
+# ... and this many network round trips (each third spans one: a delayed loop's slowest
+# modes have periods of about a round trip). [-]
+HOLD_MIN_ROUND_TRIPS = 3.0
+# Growth: the peak error rising from third to third, the last above this times the
+# first's ... [-]
 GROWTH_ERROR_TOLERANCE = 1.01
 # ... and above this floor (a settled run's numerical noise is not growth). [rad]
 GROWTH_ERROR_FLOOR_RAD = 1e-4
-# Decay: the second half's peak joint speed at most this times the first half's ... [-]
+# Decay: a later third's peak joint speed at most this times the first third's. [-]
 DECAY_SPEED_RATIO = 0.98
-# ... or under this floor (a slave at rest). [rad/s]
+# A slave whose peak speed in the last third is under this is at rest. [rad/s]
 GROWTH_SPEED_FLOOR_RAD_S = 1e-3
 # Without a final hold: the delay-aligned error never exceeds this ... [rad]
 STABLE_MAX_ERROR_RAD = 0.2
@@ -131,10 +128,10 @@ def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(a * a))) if a.size else math.nan
 
 
-def hold_halves(
+def hold_thirds(
     err: np.ndarray, speed: np.ndarray, in_hold: np.ndarray, dt_s: float, min_s: float = HOLD_MIN_S
 ) -> dict[str, list[float]] | None:
-    """Peak error and peak joint speed in the two halves of the final hold.
+    """Peak error and peak joint speed in the three thirds of the final hold.
 
     Args:
         err: delay-aligned error by slave period (max over joints; NaN: none). [rad]
@@ -144,13 +141,12 @@ def hold_halves(
         min_s: the shortest hold that can be judged (:func:`hold_min_s`). [s]
 
     Returns:
-        ``{"error_rad": [first, second], "speed_rad_s": [first, second]}``, or None if the
-        hold is shorter than ``min_s``.
+        ``{"error_rad": [first, second, third], "speed_rad_s": [...]}``, or None if the hold
+        is shorter than ``min_s``.
     """
     idx = np.flatnonzero(in_hold)
-    if idx.size < max(2, round(min_s / dt_s)):
+    if idx.size < max(3, round(min_s / dt_s)):
         return None
-    h = idx.size // 2
 
     def peak(a: np.ndarray) -> float:
         # a period without a master row to compare with (a log that lost it) is left out;
@@ -158,9 +154,10 @@ def hold_halves(
         a = a[np.isfinite(a)]
         return float(np.max(a)) if a.size else math.nan
 
+    parts = np.array_split(idx, 3)
     return {
-        "error_rad": [peak(err[idx[:h]]), peak(err[idx[h:]])],
-        "speed_rad_s": [peak(speed[idx[:h]]), peak(speed[idx[h:]])],
+        "error_rad": [peak(err[p]) for p in parts],
+        "speed_rad_s": [peak(speed[p]) for p in parts],
     }
 
 
@@ -175,16 +172,27 @@ def hold_min_s(network_delay_s: float | None) -> float:
     return max(HOLD_MIN_S, HOLD_MIN_ROUND_TRIPS * 2.0 * network_delay_s)
 
 
-def grows(halves: dict[str, list[float]]) -> bool:
-    """Whether the motion over the final hold grows, or fails to die out (module docstring)."""
-    e1, e2 = halves["error_rad"]
-    v1, v2 = halves["speed_rad_s"]
-    moving = not v2 <= GROWTH_SPEED_FLOOR_RAD_S
-    # a slave at rest in the second half may approach a steady offset from below: that is
-    # settling, not growth (with the master still, the error cannot grow without motion)
-    error_grows = moving and not e2 <= max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)
-    speed_stays = moving and not v2 <= DECAY_SPEED_RATIO * v1
-    return bool(error_grows or speed_stays)
+def grows(thirds: dict[str, list[float]]) -> bool:
+    """Whether the motion over the final hold grows, or fails to die out (module docstring).
+
+    A slave at rest in the last third (peak speed under ``GROWTH_SPEED_FLOOR_RAD_S``) does
+    not grow: with the master still the error cannot grow without motion (it may settle
+    onto an offset from below). Otherwise the motion grows if the peak speed rises from
+    third to third, or no later third has decayed below ``DECAY_SPEED_RATIO`` times the
+    first's (a sustained oscillation), or the peak error rises from third to third beyond
+    ``GROWTH_ERROR_TOLERANCE`` and ``GROWTH_ERROR_FLOOR_RAD`` (a drift). A single transient
+    late in the hold (a correction arriving) rises after a decay: it is not growth.
+    """
+    e1, e2, e3 = thirds["error_rad"]
+    v1, v2, v3 = thirds["speed_rad_s"]
+    if not all(math.isfinite(x) for x in (e1, e2, e3, v1, v2, v3)):
+        return True  # nothing to compare with: not shown to decay
+    if v3 <= GROWTH_SPEED_FLOOR_RAD_S:
+        return False
+    speed_rises = v1 < v2 < v3
+    speed_stays = min(v2, v3) >= DECAY_SPEED_RATIO * v1
+    error_rises = e1 < e2 < e3 and e3 > max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)
+    return bool(speed_rises or speed_stays or error_rises)
 
 
 def stability(
@@ -192,20 +200,20 @@ def stability(
     finite: bool,
     aligned_max: float,
     final_aligned: float,
-    halves: dict[str, list[float]] | None,
+    thirds: dict[str, list[float]] | None,
 ) -> tuple[bool, dict[str, Any]]:
     """The ``stable`` verdict (module docstring) and what it rests on.
 
     Returns:
         ``(stable, stability)``; ``stability`` holds ``basis`` (``"hold"``: the growth test
-        over the final hold; ``"bounds"``: no final hold, the error bounds) and the halves'
+        over the final hold; ``"bounds"``: no final hold, the error bounds) and the thirds'
         peaks.
     """
     bounded = bool(finished and finite and aligned_max < BOUNDED_ERROR_RAD)
-    if halves is None:
+    if thirds is None:
         within = aligned_max < STABLE_MAX_ERROR_RAD and final_aligned < STABLE_FINAL_ERROR_RAD
         return bool(bounded and within), {"basis": "bounds"}
-    return bool(bounded and not grows(halves)), {"basis": "hold", **halves}
+    return bool(bounded and not grows(thirds)), {"basis": "hold", **thirds}
 
 
 def joint_speed(q: np.ndarray, dt_s: float) -> np.ndarray:
@@ -357,13 +365,13 @@ def tracking_metrics(
         dt_s, err, x_s, gap_m2s_ns, gap_s2m_ns, gap_threshold_ns,
         int(started[0]) if started.size else len(q_s),
     )  # fmt: skip
-    halves = None
+    thirds = None
     if hold_start_s is not None and math.isfinite(hold_start_s):
         in_hold = valid.copy()
         in_hold[valid] = pos * dt_s >= hold_start_s
         speed = joint_speed(q_s, dt_s)
-        halves = hold_halves(err, speed, in_hold, dt_s, hold_min_s(network_delay_s))
-    stable, basis = stability(finished, finite, aligned_max, final_aligned, halves)
+        thirds = hold_thirds(err, speed, in_hold, dt_s, hold_min_s(network_delay_s))
+    stable, basis = stability(finished, finite, aligned_max, final_aligned, thirds)
     bad_rows = np.flatnonzero(~np.isfinite(q_s).all(axis=1)) if len(q_s) else np.array([])
     diverged_at = (
         len(q_s) * dt_s if not finished else (float(bad_rows[0]) * dt_s if bad_rows.size else None)

@@ -66,7 +66,8 @@ def test_a_slowly_growing_run_is_unstable_inside_the_bounds():
     assert s["diverged_at_s"] is None
     basis = s["stability"]
     assert basis["basis"] == "hold"
-    assert basis["speed_rad_s"][1] > basis["speed_rad_s"][0]
+    v1, v2, v3 = basis["speed_rad_s"]
+    assert v1 < v2 < v3
     assert s["stable"] is False
 
 
@@ -75,10 +76,10 @@ def test_a_slowly_decaying_run_is_stable_but_not_settled():
     bound), but the hold's error and speed decay (it is 10 mrad off at 90 s)."""
     s = _summary("pd", ("pd.omega_n_rad_s=0.78",))
     assert s["final_error_rad"] > STABLE_FINAL_ERROR_RAD
-    e1, e2 = s["stability"]["error_rad"]
-    v1, v2 = s["stability"]["speed_rad_s"]
-    assert e2 < e1
-    assert v2 < v1
+    e1, _, e3 = s["stability"]["error_rad"]
+    v1, v2, v3 = s["stability"]["speed_rad_s"]
+    assert e3 < e1
+    assert v1 > v2 > v3
     assert s["stable"] is True
     assert s["settled"] is False
 
@@ -101,23 +102,25 @@ def test_a_run_cut_before_its_hold_is_judged_on_the_bounds():
 
 
 @pytest.mark.parametrize(
-    ("halves", "growing"),
+    ("thirds", "growing"),
     [
         # at rest, settling onto an offset from below: not growth
-        ({"error_rad": [3.2e-4, 3.5e-4], "speed_rad_s": [4e-4, 7e-5]}, False),
-        # a decaying oscillation
-        ({"error_rad": [0.14, 0.13], "speed_rad_s": [0.21, 0.20]}, False),
-        # a sustained oscillation: the speed does not die out
-        ({"error_rad": [0.02, 0.02], "speed_rad_s": [0.03, 0.03]}, True),
-        # a growing one
-        ({"error_rad": [0.02, 0.03], "speed_rad_s": [0.03, 0.04]}, True),
+        ({"error_rad": [3.24e-4, 3.29e-4, 3.55e-4], "speed_rad_s": [4e-4, 1.6e-4, 3e-5]}, False),
+        # a slowly decaying oscillation (pd at omega_n = 0.78 rad/s)
+        ({"error_rad": [0.139, 0.139, 0.128], "speed_rad_s": [0.211, 0.201, 0.189]}, False),
+        # a sustained oscillation: no third decays
+        ({"error_rad": [0.02, 0.02, 0.02], "speed_rad_s": [0.03, 0.0299, 0.03]}, True),
+        # a growing one (pd at 0.86 on the circle)
+        ({"error_rad": [0.0211, 0.0241, 0.0258], "speed_rad_s": [0.0317, 0.0339, 0.0381]}, True),
         # a drift that picks up while the speed's peak fell (the motion's tail came first)
-        ({"error_rad": [1e-3, 5e-3], "speed_rad_s": [0.1, 0.01]}, True),
+        ({"error_rad": [1e-3, 3e-3, 5e-3], "speed_rad_s": [0.1, 0.01, 0.02]}, True),
+        # one transient late in the hold, after a decay (a correction arriving)
+        ({"error_rad": [4e-3, 1e-3, 3e-3], "speed_rad_s": [0.02, 0.004, 0.015]}, False),
         # numerical noise of a settled run
-        ({"error_rad": [1e-9, 2e-9], "speed_rad_s": [1e-7, 2e-7]}, False),
-        # no master row to compare with in the second half: not a pass
-        ({"error_rad": [1e-3, math.nan], "speed_rad_s": [0.1, 0.01]}, True),
+        ({"error_rad": [1e-9, 2e-9, 3e-9], "speed_rad_s": [1e-7, 2e-7, 3e-7]}, False),
+        # no master row to compare with in a third: not shown to decay
+        ({"error_rad": [1e-3, 1e-3, math.nan], "speed_rad_s": [0.1, 0.01, 0.01]}, True),
     ],
 )
-def test_growth_test(halves, growing):
-    assert grows(halves) is growing
+def test_growth_test(thirds, growing):
+    assert grows(thirds) is growing
