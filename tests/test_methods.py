@@ -62,3 +62,29 @@ def test_an_added_method_is_built_validated_and_run(pd_soft, tmp_path):
 def test_an_unregistered_method_is_a_one_line_error(capsys):
     with pytest.raises(UserError, match="unknown method 'pd-soft'"):
         resolve(None, ["run.method=pd-soft"])
+
+
+def _same_run(a: dict, b: dict) -> None:
+    """Two summaries of one run under two method names: equal but for the name and clock."""
+    skip = {"method", "wall_s", "realtime_factor"}
+    assert {k: v for k, v in a.items() if k not in skip} == {
+        k: v for k, v in b.items() if k not in skip
+    }
+
+
+@pytest.mark.parametrize(("variant", "base"), [("smo-k0", "smo"), ("smith", "smo-dc")])
+def test_a_variant_is_its_base_with_its_settings(variant, base):
+    """smo-k0 and smith are registry lines: smo and smo-dc with the sliding gain at zero,
+    whatever the configuration says of it; the run is named after the variant."""
+    record = method(variant)
+    assert record.runs == base
+    assert variant in build_parser()._option_string_actions["--method"].choices
+    profiles = load_profiles("gaussian:0.5,0.025")
+    sets = ["run.duration_s=8"]
+    got = summary_of(resolve(None, [*sets, "smo.k_per_inertia=5"], method=variant), *profiles)
+    want = summary_of(resolve(None, [*sets, "smo.k_per_inertia=0"], method=base), *profiles)
+    assert got["method"] == variant
+    _same_run(got, want)
+    # and the sliding gain changes the base's run (the variant is not its base by accident)
+    other = summary_of(resolve(None, sets, method=base), *profiles)
+    assert other["delay_aligned_rms_rad"] != got["delay_aligned_rms_rad"]

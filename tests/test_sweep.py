@@ -136,6 +136,13 @@ def test_a_dask_cli_cluster_gives_identical_rows(local_rows, tmp_path):
             ["--methods", "smo", "--delays", "constant:0.1", "--scheduler", "tcp://127.0.0.1:1"],
             "cannot reach the Dask scheduler",
         ),
+        (["--methods", "smo", "--delays", "constant:0.1", "--grid", "smo.slope_c"], "--grid"),
+        (["--methods", "smo", "--delays", "constant:0.1", "--grid", "smo.slope_c="], "--grid"),
+        (
+            ["--methods", "smo", "--delays", "constant:0.1", "--grid", "smo.slope_c=1,fast"],
+            "smo.slope_c",
+        ),
+        (["--methods", "smo", "--delays", "constant:0.1", "--grid", "smo.nope=1"], "smo.nope"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_no_csv(argv, needle, tmp_path, capsys):
@@ -150,3 +157,23 @@ def test_bad_input_is_one_line_exit_2_and_no_csv(argv, needle, tmp_path, capsys)
     # nothing written, and the earlier complete sweep is kept
     assert sorted(p.name for p in out.iterdir()) == ["sweep.csv"]
     assert (out / "sweep.csv").read_text() == "an earlier sweep\n"
+
+
+def test_a_grid_over_a_configuration_value_gives_the_single_runs(tmp_path):
+    """``--grid`` sweeps any configuration value: one row per value (after the --set
+    overrides), equal to the single run with that value set, and labelled in the tables."""
+    out = tmp_path / "grid"
+    argv = ["--methods", "smo", "--delays", "constant:0.2", "--duration-s", "2", "--quiet"]
+    argv += ["--grid", "nominal.inertia_scale=0.7,1.3", "--set", "smo.slope_c=10"]
+    assert main([*argv, "--workers", "1", "--out", str(out)]) == 0
+    rows = read_rows(out / "sweep.csv")
+    assert [r["nominal.inertia_scale"] for r in rows] == [0.7, 1.3]
+    assert [r["grid"] for r in rows] == ["nominal.inertia_scale=0.7", "nominal.inertia_scale=1.3"]
+    for row in rows:
+        sets = ["smo.slope_c=10", f"nominal.inertia_scale={row['nominal.inertia_scale']}"]
+        config = resolve(None, sets, method="smo", duration_s=2.0, robot="pantograph")
+        single = dict(flatten(summary_of(config, *load_profiles("constant:0.2"))))
+        assert {k: v for k, v in _case(row).items() if k in single} == _case(single)
+    assert rows[0]["delay_aligned_rms_rad"] != rows[1]["delay_aligned_rms_rad"]
+    table = (out / "sweep.md").read_text()
+    assert "| `constant:0.2 nominal.inertia_scale=0.7` |" in table

@@ -3,12 +3,15 @@
 Usage::
 
     teleop-sweep --methods smo,smo-dc --delays SPEC [SPEC ...] --seeds 0,1 [--robot R]
-                 [--reference REF] [--duration-s S] [--config FILE.toml] [--set k=v ...]
+                 [--grid SECTION.KEY=V1,V2,... ...] [--reference REF] [--duration-s S]
+                 [--config FILE.toml] [--set k=v ...]
                  --out DIR [--workers N | --scheduler tcp://HOST:PORT]
 
-Every case (method x delay x seed) is one deterministic ``teleop-sim`` run; ``DIR/sweep.csv``
-has one row per case, in that order: ``robot, method, delay, seed`` as given, ``error``
-(empty unless the case failed), then every key of the ``teleop-sim --summary`` JSON of the
+Every case (method x delay x grid point x seed) is one deterministic ``teleop-sim`` run;
+``--grid SECTION.KEY=V1,V2`` (repeatable) sweeps any configuration value, as ``--set`` would
+set it (after the ``--set`` overrides). ``DIR/sweep.csv`` has one row per case, in that
+order: ``robot, method, delay, seed`` as given, ``error`` (empty unless the case failed),
+each grid key with its value, then every key of the ``teleop-sim --summary`` JSON of the
 case (nested keys joined with dots, values written as JSON scalars at full precision:
 ``wall_s``, ``realtime_factor`` and ``hot_path`` describe the run, not the case).
 ``DIR/map.png`` shows methods x profiles coloured by the delay-aligned RMS (the median
@@ -63,7 +66,7 @@ from plumbing.supervise import PARENT_PID_ENV, end_with_parent
 from tools.cli import profiles_of
 
 PROG = "teleop-sweep"
-CASE_COLUMNS = ("robot", "method", "delay", "seed", "error")
+CASE_COLUMNS = ("robot", "method", "delay", "seed", "error", "grid")
 TEXT_COLUMNS = ("robot", "method", "delay", "error")
 # How long to wait for an existing scheduler to answer. [s]
 CONNECT_TIMEOUT_S = 5.0
@@ -83,6 +86,7 @@ class Case:
     sets: tuple[str, ...]
     reference: str | None
     duration_s: float | None
+    grid: tuple[tuple[str, str], ...] = ()  # this case's (SECTION.KEY, value) of --grid
 
 
 def run_case(case: Case) -> dict[str, Any]:
@@ -97,6 +101,8 @@ def run_case(case: Case) -> dict[str, Any]:
         "delay": case.delay,
         "seed": case.seed,
         "error": "",
+        "grid": " ".join(f"{key}={value}" for key, value in case.grid),
+        **{key: grid_value(value) for key, value in case.grid},
     }
     try:
         from common.config import resolve  # noqa: PLC0415
@@ -104,7 +110,7 @@ def run_case(case: Case) -> dict[str, Any]:
 
         config = resolve(
             case.config_text,
-            list(case.sets),
+            [*case.sets, *(f"{key}={value}" for key, value in case.grid)],
             source=case.config_source,
             robot=case.robot,
             method=case.method,
@@ -117,6 +123,39 @@ def run_case(case: Case) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - a failed case is a row, not a crashed sweep
         row["error"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
     return row
+
+
+def grid_value(text: str) -> Any:
+    """A grid value as the row holds it: a number if it reads as one, else the text."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
+    """``--grid SECTION.KEY=V1,V2,...`` flags: ``(key, values)`` in their order.
+
+    Raises:
+        UserError: no ``=``, no values, an empty value, or a key given twice.
+    """
+    out: list[tuple[str, list[str]]] = []
+    for item in items:
+        key, eq, values = item.partition("=")
+        key = key.strip()
+        if not eq or "." not in key:
+            raise UserError(f"--grid expects SECTION.KEY=V1,V2,..., got {item!r}")
+        vals = _list(values, "grid")
+        if any(k == key for k, _ in out):
+            raise UserError(f"--grid: {key} given twice")
+        out.append((key, vals))
+    return out
+
+
+def case_label(row: dict[str, Any]) -> str:
+    """A row's line in the tables and the map: its delay, and its grid point if any."""
+    grid = row.get("grid") or ""
+    return f"{row['delay']} {grid}" if grid else row["delay"]
 
 
 def flatten(summary: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -148,7 +187,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     with path.open(newline="") as f:
         return [
             {
-                k: (v if k in ("robot", "method", "delay", "error") else value(v))
+                k: (v if k in ("robot", "method", "delay", "error", "grid") else value(v))
                 for k, v in r.items()
             }
             for r in csv.DictReader(f)
@@ -172,6 +211,13 @@ def build_parser() -> UserErrorParser:
         "directions), recorded:RUN.mcap",
     )
     p.add_argument("--seeds", default="0", help="comma list of seeds (default 0)")
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=V1,V2,...",
+        help="sweep a configuration value too (repeatable: the grids multiply)",
+    )
     p.add_argument("--robot", choices=ROBOTS, default="pantograph", help="default pantograph")
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
     p.add_argument("--environment", choices=ENVIRONMENTS, help="what the slave touches")
@@ -217,8 +263,15 @@ def cases_of(args: argparse.Namespace) -> list[Case]:
         args.set = [*args.set, f"environment.kind={args.environment}"]
     text = read_text(args.config, "config file") if args.config else None
     source = str(args.config) if args.config else "config"
-    for m in methods:  # every --set and the file are checked before the first case runs
-        resolve(text, list(args.set), source=source, robot=args.robot, method=m)
+    grid = parse_grid(args.grid)
+    points = [
+        tuple(zip((k for k, _ in grid), combo, strict=True))
+        for combo in itertools.product(*(vals for _, vals in grid))
+    ]
+    # every --set, grid value and the file are checked before the first case runs
+    for m, point in itertools.product(methods, points):
+        sets = [*args.set, *(f"{key}={value}" for key, value in point)]
+        resolve(text, sets, source=source, robot=args.robot, method=m)
     return [
         Case(
             args.robot,
@@ -231,8 +284,9 @@ def cases_of(args: argparse.Namespace) -> list[Case]:
             tuple(args.set),
             args.reference,
             args.duration_s,
+            point,
         )  # fmt: skip
-        for m, spec, seed in itertools.product(methods, args.delays, seeds)
+        for m, spec, point, seed in itertools.product(methods, args.delays, points, seeds)
     ]
 
 
@@ -334,7 +388,7 @@ def format_table(rows: list[dict]) -> str:
     With gaps in the rows, a second table says what the slave did in them (:func:`gap_table`).
     """
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    delays = list(dict.fromkeys(r["delay"] for r in rows))
+    delays = list(dict.fromkeys(case_label(r) for r in rows))
 
     def worst(here: list[dict], key: str) -> float:
         values = [r.get(key) for r in here]
@@ -349,7 +403,7 @@ def format_table(rows: list[dict]) -> str:
     for d in delays:
         cells = []
         for m in methods:
-            here = [r for r in rows if r["method"] == m and r["delay"] == d]
+            here = [r for r in rows if r["method"] == m and case_label(r) == d]
             if not here or any(r.get("error") for r in here):
                 cells.append("error")
                 continue
@@ -386,7 +440,9 @@ def lag_table(rows: list[dict], methods: list[str], delays: list[str]) -> str:
     for d in delays:
         cells = []
         for m in methods:
-            here = [r for r in rows if r["method"] == m and r["delay"] == d and not r.get("error")]
+            here = [
+                r for r in rows if r["method"] == m and case_label(r) == d and not r.get("error")
+            ]
             net = [r.get("network_aligned_rms_rad") for r in here]
             rtt = [r.get("effective_rtt_s") for r in here]
             if not here or any(not isinstance(v, float) for v in net + rtt):
@@ -416,7 +472,7 @@ def gap_table(rows: list[dict], methods: list[str], delays: list[str]) -> str:
         "|---|---|" + "---|" * len(methods),
     ]
     for d in delays:
-        here_d = [r for r in rows if r["delay"] == d and not r.get("error")]
+        here_d = [r for r in rows if case_label(r) == d and not r.get("error")]
         longest = " / ".join(f"{most(here_d, f'gap_max_s.{x}'):.2g}" for x in ("m2s", "s2m"))
         cells = []
         for m in methods:
@@ -447,13 +503,13 @@ def plot_map(rows: list[dict], path: Path) -> Path:
     from tools.plots import _figure, _save  # noqa: PLC0415
 
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    delays = list(dict.fromkeys(r["delay"] for r in rows))
+    delays = list(dict.fromkeys(case_label(r) for r in rows))
     rms = np.full((len(methods), len(delays)), np.nan)
     unstable = np.zeros_like(rms, dtype=bool)
     failed = np.zeros_like(rms, dtype=bool)
     for i, m in enumerate(methods):
         for j, d in enumerate(delays):
-            here = [r for r in rows if r["method"] == m and r["delay"] == d]
+            here = [r for r in rows if r["method"] == m and case_label(r) == d]
             ok = [r for r in here if not r.get("error")]
             failed[i, j] = len(ok) < len(here)
             values = [r.get("delay_aligned_rms_rad") for r in ok]

@@ -715,7 +715,8 @@ def make_controller(
         UserError: unknown method, or P-like's damping condition violated.
     """
     record = method_record(method)  # UserError for an unknown name
-    added = record.controller_class()
+    method = record.runs  # a variant runs its base's implementation
+    added = method_record(method).controller_class()
     gains = pd_gains(J_nom, omega_n_rad_s, zeta)
     smo = None
     if method in ("smo", "smo-dc", "smo-fr"):

@@ -9,7 +9,9 @@ A master-only method (its command uses the generic slave law and needs nothing f
 slave's side) is one module defining a :class:`~common.control.controllers.Controller`
 subclass (its ``init``, ``step`` and ``describe``) plus one :class:`Method` line naming
 that class in :data:`REGISTRY` (``docs/architecture.md``, "Add a method"). The built-in
-methods (``implementation=""``) are the cases of ``Controller`` itself.
+methods (``implementation=""``) are the cases of ``Controller`` itself. A variant
+(``variant_of``) is one line: a registered method run with some settings fixed
+(``settings``, applied over the run's configuration when its controller is built).
 """
 
 from __future__ import annotations
@@ -42,6 +44,15 @@ class Method:
     passivity: str = PASSIVITY_NONE
     # "module:Class" of a Controller subclass; "" for the cases of Controller itself
     implementation: str = ""
+    # a variant: the registered method it runs, with ``settings`` fixed ("" for none)
+    variant_of: str = ""
+    # a variant's settings, ("section.key", "value") pairs, over the run's configuration
+    settings: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def runs(self) -> str:
+        """The name of the implementation this method runs (a variant: its base's)."""
+        return self.variant_of or self.name
 
     def controller_class(self) -> type | None:
         """The Controller subclass of an added method (None: a built-in one)."""
@@ -66,6 +77,15 @@ REGISTRY: tuple[Method, ...] = (
            reflects_force=True, passivity=PASSIVITY_OBSERVERS),
     Method("smo-fr", "smo with force reflection from a model of the environment",
            reflects_force=True, needs_slave_model=True),
+    # The SMO's sliding term as an ablation, and the plain predictor it extends: with
+    # K = 0 the observer's correction eta decays at its own rate C and the prediction is
+    # the nominal model driven by the commands, open loop (docs/method.md, "What the
+    # sliding term buys"); smo-dc's echo-indexed correction on that model is a Smith
+    # predictor.
+    Method("smo-k0", "smo without its sliding term (smo.k_per_inertia = 0): an ablation",
+           variant_of="smo", settings=(("smo.k_per_inertia", "0"),)),
+    Method("smith", "Smith predictor: the nominal model with the echo-indexed correction",
+           variant_of="smo-dc", settings=(("smo.k_per_inertia", "0"),)),
 )
 # fmt: on
 

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import Config
+from common.config import Config, apply_set
 from common.control.controllers import Controller, make_controller, pd_gains
 from common.control.dob import dob_params
 from common.control.methods import method as method_record
@@ -80,8 +80,14 @@ def nominal_model(config: Config) -> tuple[Pair, Pair]:
 def controller_from_config(
     config: Config, delay_bound_s: tuple[float, float], J_nom: Pair, b_nom: Pair
 ) -> Controller:
-    """The configured method with the module's tuning rules."""
+    """The configured method with the module's tuning rules.
+
+    A variant's settings (``common.control.methods.Method.settings``) apply over the
+    configuration's.
+    """
     c = config
+    for key, value in method_record(c.run.method).settings:
+        c = apply_set(c, f"{key}={value}")
     return make_controller(
         c.run.method,
         J_nom=J_nom,
