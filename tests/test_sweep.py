@@ -165,15 +165,20 @@ def test_a_grid_over_a_configuration_value_gives_the_single_runs(tmp_path):
     out = tmp_path / "grid"
     argv = ["--methods", "smo", "--delays", "constant:0.2", "--duration-s", "2", "--quiet"]
     argv += ["--grid", "nominal.inertia_scale=0.7,1.3", "--set", "smo.slope_c=10"]
+    argv += ["--grid", "slave.coulomb_nm=0.001,0.001"]  # a pair: one value
     assert main([*argv, "--workers", "1", "--out", str(out)]) == 0
     rows = read_rows(out / "sweep.csv")
     assert [r["nominal.inertia_scale"] for r in rows] == [0.7, 1.3]
-    assert [r["grid"] for r in rows] == ["nominal.inertia_scale=0.7", "nominal.inertia_scale=1.3"]
+    assert [r["grid"] for r in rows] == [
+        "nominal.inertia_scale=0.7 slave.coulomb_nm=0.001,0.001",
+        "nominal.inertia_scale=1.3 slave.coulomb_nm=0.001,0.001",
+    ]
     for row in rows:
         sets = ["smo.slope_c=10", f"nominal.inertia_scale={row['nominal.inertia_scale']}"]
+        sets.append("slave.coulomb_nm=0.001,0.001")
         config = resolve(None, sets, method="smo", duration_s=2.0, robot="pantograph")
         single = dict(flatten(summary_of(config, *load_profiles("constant:0.2"))))
         assert {k: v for k, v in _case(row).items() if k in single} == _case(single)
     assert rows[0]["delay_aligned_rms_rad"] != rows[1]["delay_aligned_rms_rad"]
     table = (out / "sweep.md").read_text()
-    assert "| `constant:0.2 nominal.inertia_scale=0.7` |" in table
+    assert "| `constant:0.2 nominal.inertia_scale=0.7 slave.coulomb_nm=0.001,0.001` |" in table

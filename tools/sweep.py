@@ -136,6 +136,9 @@ def grid_value(text: str) -> Any:
 def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
     """``--grid SECTION.KEY=V1,V2,...`` flags: ``(key, values)`` in their order.
 
+    Values are separated by commas, or by semicolons for a key whose value is a pair
+    (``slave.coulomb_nm=0,0;0.002,0.002``).
+
     Raises:
         UserError: no ``=``, no values, an empty value, or a key given twice.
     """
@@ -145,7 +148,11 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
         key = key.strip()
         if not eq or "." not in key:
             raise UserError(f"--grid expects SECTION.KEY=V1,V2,..., got {item!r}")
-        vals = _list(values, "grid")
+        # pairs (``slave.coulomb_nm=0,0;0.002,0.002``) are separated by semicolons
+        sep = ";" if _holds_pairs(key) else ","
+        vals = [v.strip() for v in values.split(sep)]
+        if not vals or any(not v for v in vals):
+            raise UserError(f"--grid {key}: expected values separated by {sep!r}, got {values!r}")
         if any(k == key for k, _ in out):
             raise UserError(f"--grid: {key} given twice")
         out.append((key, vals))
@@ -156,6 +163,16 @@ def case_label(row: dict[str, Any]) -> str:
     """A row's line in the tables and the map: its delay, and its grid point if any."""
     grid = row.get("grid") or ""
     return f"{row['delay']} {grid}" if grid else row["delay"]
+
+
+def _holds_pairs(key: str) -> bool:
+    """Whether a configuration key's value is a pair (or longer tuple) by its default."""
+    from common.config import Config  # noqa: PLC0415
+
+    node: Any = Config()
+    for part in key.split("."):
+        node = getattr(node, part, None)
+    return isinstance(node, tuple)
 
 
 def flatten(summary: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -216,7 +233,8 @@ def build_parser() -> UserErrorParser:
         action="append",
         default=[],
         metavar="SECTION.KEY=V1,V2,...",
-        help="sweep a configuration value too (repeatable: the grids multiply)",
+        help="sweep a configuration value too (repeatable: the grids multiply; separate "
+        "pairs with ';': slave.coulomb_nm='0,0;0.002,0.002')",
     )
     p.add_argument("--robot", choices=ROBOTS, default="pantograph", help="default pantograph")
     p.add_argument("--reference", choices=REFERENCES, help="default five (paper Fig. 8)")
