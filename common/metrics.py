@@ -112,8 +112,13 @@ RECOVERY_FLOOR_RAD = 1e-3
 RECOVERY_HOLD_S = 0.2
 # The contact keys printed after them when a run has them (an object, a force method).
 FORCE_SUMMARY_KEYS = (
+    "force_target_ratio",
+    "presses",
     "force_error_rms_n",
+    "force_error_fb_rms_n",
     "force_error_max_n",
+    "displayed_stiffness_n_per_m",
+    "environment_stiffness_n_per_m",
     "penetration_max_m",
     "contact_force_mean_n",
     "display_force_mean_n",
@@ -141,8 +146,9 @@ def hold_thirds(
         min_s: the shortest hold that can be judged (:func:`hold_min_s`). [s]
 
     Returns:
-        ``{"error_rad": [first, second, third], "speed_rad_s": [...]}``, or None if the hold
-        is shorter than ``min_s``.
+        ``{"error_rad": [first, second, third], "speed_rad_s": [...], "end_error_rad": e}``
+        (the thirds' peaks and the error of the hold's last period), or None if the hold is
+        shorter than ``min_s``.
     """
     idx = np.flatnonzero(in_hold)
     if idx.size < max(3, round(min_s / dt_s)):
@@ -155,9 +161,11 @@ def hold_thirds(
         return float(np.max(a)) if a.size else math.nan
 
     parts = np.array_split(idx, 3)
+    tail = err[idx][np.isfinite(err[idx])]
     return {
         "error_rad": [peak(err[p]) for p in parts],
         "speed_rad_s": [peak(speed[p]) for p in parts],
+        "end_error_rad": float(tail[-1]) if tail.size else math.nan,
     }
 
 
@@ -180,18 +188,25 @@ def grows(thirds: dict[str, list[float]]) -> bool:
     onto an offset from below). Otherwise the motion grows if the peak speed rises from
     third to third, or no later third has decayed below ``DECAY_SPEED_RATIO`` times the
     first's (a sustained oscillation), or the peak error rises from third to third beyond
-    ``GROWTH_ERROR_TOLERANCE`` and ``GROWTH_ERROR_FLOOR_RAD`` (a drift). A single transient
-    late in the hold (a correction arriving) rises after a decay: it is not growth.
+    ``GROWTH_ERROR_TOLERANCE`` and ``GROWTH_ERROR_FLOOR_RAD`` and is still at least half of
+    the last third's peak when the hold ends (a drift). A single transient late in the hold
+    (a correction arriving) rises after a decay, and bumps that die out by the end (gaps of
+    a lossy link in the hold) do not persist: neither is growth.
     """
     e1, e2, e3 = thirds["error_rad"]
     v1, v2, v3 = thirds["speed_rad_s"]
-    if not all(math.isfinite(x) for x in (e1, e2, e3, v1, v2, v3)):
+    end = thirds.get("end_error_rad", e3)
+    if not all(math.isfinite(x) for x in (e1, e2, e3, v1, v2, v3, end)):
         return True  # nothing to compare with: not shown to decay
     if v3 <= GROWTH_SPEED_FLOOR_RAD_S:
         return False
     speed_rises = v1 < v2 < v3
     speed_stays = min(v2, v3) >= DECAY_SPEED_RATIO * v1
-    error_rises = e1 < e2 < e3 and e3 > max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)
+    error_rises = (
+        e1 < e2 < e3
+        and e3 > max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)
+        and end >= 0.5 * e3
+    )
     return bool(speed_rises or speed_stays or error_rises)
 
 
@@ -516,6 +531,9 @@ def _farthest(x: np.ndarray, x0: np.ndarray) -> float:
 
 # A contact is a force on the slave's handle above this. [N]
 CONTACT_N = 0.05
+# A method whose mean contact force over the hold is under this share of the press's
+# target does not press (it is never reported as a best baseline). [-]
+PRESSING_RATIO = 0.5
 # With an object: a stable run stays out of it by less than this. [m]
 STABLE_PENETRATION_M = 0.02
 
@@ -532,6 +550,8 @@ def force_metrics(
     hold_window_s: tuple[float, float],
     passivity_m: np.ndarray,
     passivity_s: np.ndarray,
+    fb_seq: np.ndarray | None = None,
+    master_penetration: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Contact metrics (``docs/metrics.md``), aligned like the position metrics.
 
@@ -547,6 +567,10 @@ def force_metrics(
         passivity_m: the master's energy figure by seq (TDPA observer; wave: energy into
             the channel so far). [J]
         passivity_s: the slave's by slave period (TDPA observer; wave: energy out). [J]
+        fb_seq: the slave period of the feedback the master displayed, by master seq (-1:
+            none); None: ``force_error_fb_rms_n`` is null.
+        master_penetration: how far the master's handle stands inside the slave's
+            object, by master seq (None: ``displayed_stiffness_n_per_m`` is null). [m]
     """
     valid = (cmd_pos >= 0) & (cmd_pos <= len(f_display) - 1)
     pos = cmd_pos[valid]
@@ -570,6 +594,22 @@ def force_metrics(
         seg = touching[start:end]
         late_losses = int(np.sum(seg[:-1] & ~seg[1:])) if seg.size > 1 else 0
     hat_err = np.hypot(*(f_hat[touching] - f_contact[touching]).T) if touching.any() else []
+    fb_err = np.array([])
+    if fb_seq is not None and len(fb_seq):
+        n_fb = min(len(fb_seq), len(f_display))
+        src = np.asarray(fb_seq[:n_fb])
+        ok = (src >= 0) & (src < len(f_contact))
+        fb_err = np.hypot(*(f_display[:n_fb][ok] - f_contact[src[ok].astype(np.int64)]).T)
+    # what the operator feels: the displayed force over how deep the master's handle
+    # stands in the object, both at the master over the press's hold (a secant stiffness)
+    stiffness = math.nan
+    if master_penetration is not None and math.isfinite(t1):
+        k = np.arange(min(len(master_penetration), len(f_display)))
+        held = (k * dt_s >= t0) & (k * dt_s <= t1) & (master_penetration[: len(k)] > 0.0)
+        if held.any():
+            depth = float(np.mean(master_penetration[: len(k)][held]))
+            shown = float(np.mean(np.hypot(*f_display[: len(k)][held].T)))
+            stiffness = shown / depth if depth > 0.0 else math.nan
     out = {
         "force_error_rms_n": _rms(np.asarray(err)),
         "force_error_max_n": float(np.nanmax(err)) if len(err) else math.nan,
@@ -586,6 +626,8 @@ def force_metrics(
         "contact_losses_late": late_losses,
         "contact_s": float(np.sum(touching)) * dt_s,
         "rfob_error_rms_n": _rms(np.asarray(hat_err)),
+        "force_error_fb_rms_n": _rms(fb_err) if fb_err.size else math.nan,
+        "displayed_stiffness_n_per_m": stiffness,
         "passivity_min_j": math.nan,
     }
     found = lookup(method)

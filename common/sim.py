@@ -124,6 +124,8 @@ class Columns(NamedTuple):
     f_ext_hat_n: np.ndarray | None
     penetration_m: np.ndarray | None  # slave [m]
     passivity_j: np.ndarray  # TDPA observer or wave channel energy [J] (NaN otherwise)
+    # master only: the slave period of the feedback it used (-1: none)
+    fb_seq: np.ndarray | None = None
 
 
 class SimLog(NamedTuple):
@@ -304,7 +306,7 @@ class _Columns:
     """The per-period columns :class:`SimLog` keeps, written through typed views."""
 
     # q_rad, x_m, p_e_rad, u_nm, q_ref_rad, x_ref_m, playout offset, target, f_display_n,
-    # passivity_j, playout gap, flags
+    # passivity_j, playout gap, flags, fb_seq
     master: Any
     _m: cython.double[:, ::1]
     # q_rad, x_m, tau_nm, cmd_seq, cmd_pos, playout offset, target, f_contact_n,
@@ -313,7 +315,7 @@ class _Columns:
     _s: cython.double[:, ::1]
 
     def __init__(self, n: int) -> None:
-        self.master = np.zeros((n, 19))
+        self.master = np.zeros((n, 20))
         self._m = self.master
         self.slave = np.zeros((n, 18))
         self._s = self.slave
@@ -338,6 +340,7 @@ class _Columns:
         mv[k, 16] = m.passivity_j
         mv[k, 17] = mp.gap_ns
         mv[k, 18] = m.flags
+        mv[k, 19] = m.fb_seq
         sv[k, 0], sv[k, 1] = s.q_rad
         sv[k, 2], sv[k, 3] = s.x_m
         sv[k, 4], sv[k, 5] = s.tau_nm
@@ -366,7 +369,7 @@ class _Columns:
                 playout_offset_ns=m[:, 12].copy(), playout_target_ns=m[:, 13].copy(),
                 f_display_n=m[:, 14:16].copy(), passivity_j=m[:, 16].copy(),
                 playout_gap_ns=m[:, 17].astype(np.int64), flags=m[:, 18].astype(np.int64),
-                **no_slave,
+                fb_seq=m[:, 19].astype(np.int64), **no_slave,
             ),
             Columns(
                 q_rad=s[:, 0:2].copy(), x_m=s[:, 2:4].copy(), tau_nm=s[:, 4:6].copy(),

@@ -13,8 +13,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
+
 from common.channel.spec import format_spec
 from common.metrics import (
+    PRESSING_RATIO,
     contact_stable,
     delay_stats,
     force_metrics,
@@ -24,6 +27,7 @@ from common.metrics import (
     tracking_metrics,
 )
 from common.sim import SimResult
+from common.station.build import device_robot, environment_params
 
 #: Name of the metadata record holding :func:`simulator_facts` in a ``teleop-sim`` log.
 SIM_FACTS_RECORD = "sim_result"
@@ -90,8 +94,16 @@ def assemble(
     if force is not None and config is not None:
         summary.update(force, environment=config.environment.kind)
         if config.environment.kind != "free":
-            summary["contact_force_target_n"] = config.reference.press_force_n
-            summary["stable"] = contact_stable(summary, force, finished)
+            target = config.reference.press_force_n
+            mean = force.get("contact_force_mean_n", math.nan)
+            ratio = mean / target if mean is not None and math.isfinite(mean) else math.nan
+            summary.update(
+                contact_force_target_n=target,
+                force_target_ratio=ratio,
+                presses=bool(ratio >= PRESSING_RATIO),
+                environment_stiffness_n_per_m=config.environment.contact[0],
+                stable=contact_stable(summary, force, finished),
+            )
     return summary
 
 
@@ -107,6 +119,18 @@ def effective_rtt_s(
     if any(p is None or not math.isfinite(p) for p in parts):
         return math.nan
     return float(sum(parts))
+
+
+def master_penetration_m(config: Any, x_m: np.ndarray) -> np.ndarray | None:
+    """How far the master's handle stands inside the slave's object, by seq. [m]
+
+    0 outside it; None in free space (no object).
+    """
+    if config.environment.kind == "free":
+        return None
+    env = environment_params(config, device_robot(config, "slave"))
+    depth = -((np.asarray(x_m) - np.asarray(env.point_m)) @ np.asarray(env.normal))
+    return np.maximum(depth, 0.0)
 
 
 def hold_start_s(reference: Any) -> float | None:
@@ -157,6 +181,8 @@ def summarize(result: SimResult) -> dict[str, Any]:
         hold_window_s=result.reference.hold_window_s,
         passivity_m=m.passivity_j,
         passivity_s=s.passivity_j,
+        fb_seq=m.fb_seq,
+        master_penetration=master_penetration_m(result.config, m.x_m),
     )
     playout = (
         playout_summary(log.m2s_playout, log.dt_s),

@@ -195,3 +195,25 @@ def test_bad_environment_is_one_line_exit_2(argv, needle, capsys):
     assert len(lines) == 1, lines
     assert lines[0].startswith("teleop-sim: error: ")
     assert needle in lines[0]
+
+
+def test_force_measures_tell_pressing_from_not_pressing():
+    """The wall press under the paper's delay. A method that transmits almost nothing has
+    almost no force error: ``force_target_ratio`` says it does not press (wave's damper in
+    series). Aligned on the applied command the round trip is charged to every method that
+    does not predict; aligned on the displayed feedback's sample, pf renders what it got."""
+    runs = {m: _press(m)[1] for m in ("pf", "wave", "tdpa", "smo-fr")}
+    for s in runs.values():
+        target = s["contact_force_target_n"]
+        assert s["force_target_ratio"] == pytest.approx(s["contact_force_mean_n"] / target)
+        assert s["presses"] is (s["force_target_ratio"] >= 0.5)
+        assert s["environment_stiffness_n_per_m"] == 3000.0
+    assert runs["wave"]["presses"] is False
+    assert runs["wave"]["force_error_rms_n"] < runs["tdpa"]["force_error_rms_n"]  # the trap
+    assert runs["smo-fr"]["force_target_ratio"] >= 0.8
+    pf = runs["pf"]
+    assert pf["force_error_fb_rms_n"] < 0.1 * pf["force_error_rms_n"]
+    assert runs["smo-fr"]["force_error_rms_n"] < runs["smo-fr"]["force_error_fb_rms_n"]
+    # what the operator feels: smo-fr renders a stiff wall, wave a soft one
+    assert runs["smo-fr"]["displayed_stiffness_n_per_m"] > 0.5 * 3000.0
+    assert runs["wave"]["displayed_stiffness_n_per_m"] < 0.05 * 3000.0

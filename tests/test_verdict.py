@@ -113,7 +113,23 @@ def test_a_run_cut_before_its_hold_is_judged_on_the_bounds():
         # a growing one (pd at 0.86 on the circle)
         ({"error_rad": [0.0211, 0.0241, 0.0258], "speed_rad_s": [0.0317, 0.0339, 0.0381]}, True),
         # a drift that picks up while the speed's peak fell (the motion's tail came first)
-        ({"error_rad": [1e-3, 3e-3, 5e-3], "speed_rad_s": [0.1, 0.01, 0.02]}, True),
+        (
+            {
+                "error_rad": [1e-3, 3e-3, 5e-3],
+                "speed_rad_s": [0.1, 0.01, 0.02],
+                "end_error_rad": 5e-3,
+            },
+            True,
+        ),
+        # rising bumps that die out by the end (loss bursts in the hold: cdob, ar1 + loss)
+        (
+            {
+                "error_rad": [1.1e-4, 1.64e-4, 1.74e-4],
+                "speed_rad_s": [1.36e-3, 6.6e-5, 1.39e-3],
+                "end_error_rad": 1.7e-7,
+            },
+            False,
+        ),
         # one transient late in the hold, after a decay (a correction arriving)
         ({"error_rad": [4e-3, 1e-3, 3e-3], "speed_rad_s": [0.02, 0.004, 0.015]}, False),
         # numerical noise of a settled run

@@ -37,9 +37,11 @@ from tools.cli import add_delay_arguments, resolve_profiles, summary_cell
 PROG = "teleop-compare"
 COLUMNS = ("robot", "method", *SUMMARY_KEYS)
 CONTACT_COLUMNS = (
-    "robot", "environment", "method", "force_error_rms_n", "force_error_max_n",
-    "penetration_max_m", "contact_force_mean_n", "display_force_mean_n", "contact_losses",
-    "contact_losses_late", "rfob_error_rms_n", "passivity_min_j", "stable",
+    "robot", "environment", "method", "force_target_ratio", "presses", "force_error_rms_n",
+    "force_error_fb_rms_n", "force_error_max_n", "displayed_stiffness_n_per_m",
+    "environment_stiffness_n_per_m", "penetration_max_m", "contact_force_mean_n",
+    "display_force_mean_n", "contact_losses", "contact_losses_late", "rfob_error_rms_n",
+    "passivity_min_j", "stable",
 )  # fmt: skip
 # The markdown table: the metrics, not the run's duration and wall time.
 TABLE_COLUMNS = tuple(c for c in COLUMNS if c not in ("sim_duration_s", "wall_s"))

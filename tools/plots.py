@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -401,7 +402,8 @@ def plot_compare(rows: Sequence[Mapping[str, Any]], out_dir: Path) -> list[Path]
     out_dir = Path(out_dir)
     robots = list(dict.fromkeys(str(r["robot"]) for r in rows))
     methods = list(dict.fromkeys(str(r["method"]) for r in rows))
-    colors = {m: f"C{i % 10}" for i, m in enumerate(methods)}
+    palette = matplotlib.colormaps["tab20" if len(methods) > 10 else "tab10"]
+    colors = {m: palette(i % palette.N) for i, m in enumerate(methods)}
     groups = {
         robot: sorted(
             (r for r in rows if str(r["robot"]) == robot),
@@ -450,7 +452,9 @@ def plot_compare(rows: Sequence[Mapping[str, Any]], out_dir: Path) -> list[Path]
             else:
                 # Keep the legend entry even if this method has no bar at all.
                 ax.bar(x, 0.0, width=bar_w * 0.92, color=colors[method], label=label)
-            text = "unstable" if not stable else ("" if drawable else "n/a")
+            diverged = row.get("diverged_at_s") not in (None, "", "None")
+            text = "" if stable else ("diverged" if diverged else "unstable")
+            text = text or ("" if drawable else "n/a")
             if text:
                 y = v if drawable else floor
                 ax.annotate(

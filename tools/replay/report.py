@@ -39,7 +39,13 @@ from common.metrics import (
     playout_summary,
 )
 from common.station.build import device_robot, reference_from_config
-from common.summary import SIM_FACTS_RECORD, assemble, hold_start_s, run_identity
+from common.summary import (
+    SIM_FACTS_RECORD,
+    assemble,
+    hold_start_s,
+    master_penetration_m,
+    run_identity,
+)
 from plumbing.logread import decode_record
 from tools.replay.reading import (
     NS_PER_S,
@@ -143,7 +149,7 @@ def collect(
                 phases[kind[0]].phase(t_start, i, p.at_s, format_spec(p.profile))
         if isinstance(msg, MasterState):
             collector.master(msg.seq, msg.stamp_ns, msg.q_rad, msg.x_m, msg.p_e_rad)
-            force_m[msg.seq] = (*msg.f_display_n, msg.passivity_j)
+            force_m[msg.seq] = (*msg.f_display_n, msg.passivity_j, msg.fb_seq, *msg.x_m)
             timing["master"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_m.add(
                 (msg.stamp_ns, *msg.q_rad, *msg.x_m, *msg.q_ref_rad, *msg.x_ref_m,
@@ -153,7 +159,7 @@ def collect(
             collector.slave(msg.stamp_ns, msg.q_rad, msg.x_m, msg.tau_nm, msg.cmd_pos)
             force_s.append(
                 (*msg.f_contact_n, *msg.f_ext_hat_n, msg.penetration_m, msg.cmd_pos,
-                 msg.passivity_j)
+                 msg.passivity_j, msg.seq)
             )  # fmt: skip
             timing["slave"].add(msg.stamp_ns, msg.loop_late_ns)
             plot_s.add(
@@ -218,16 +224,26 @@ def _scenarios(logs: Sequence[LogFile]) -> dict[str, Scenario]:
 def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, Any]:
     """The contact metrics (``common.metrics.force_metrics``) of a log's state records."""
     n = max(force_m) + 1 if force_m else 0
-    m = np.full((n, 3), np.nan)
+    m = np.full((n, 6), np.nan)
     for seq, row in force_m.items():
         m[seq] = row
-    sl = np.asarray(force_s, dtype=float).reshape(-1, 7)
+    m_x = m[:, 4:6]
+    sl = np.asarray(force_s, dtype=float).reshape(-1, 8)
     robot = device_robot(config, "master")
-    hold = reference_from_config(config, robot).hold_window_s
+    reference = reference_from_config(config, robot)
+    # the row of the slave period whose feedback the master displayed, by master seq
+    seqs = sl[:, 7]
+    fb_seq = np.where(np.isfinite(m[:, 3]), m[:, 3], -1.0)
+    row = np.minimum(np.searchsorted(seqs, fb_seq), max(len(seqs) - 1, 0))
+    found = (fb_seq >= 0) & (len(seqs) > 0)
+    if len(seqs):
+        found &= seqs[row] == fb_seq
+    fb = np.where(found, row, -1)
     return force_metrics(
         dt_s=config.run.dt_s, method=config.run.method, f_display=m[:, 0:2],
         f_contact=sl[:, 0:2], f_hat=sl[:, 2:4], penetration=sl[:, 4], cmd_pos=sl[:, 5],
-        hold_window_s=hold, passivity_m=m[:, 2], passivity_s=sl[:, 6],
+        hold_window_s=reference.hold_window_s, passivity_m=m[:, 2], passivity_s=sl[:, 6],
+        fb_seq=fb, master_penetration=master_penetration_m(config, m_x),
     )  # fmt: skip
 
 
