@@ -1,6 +1,8 @@
 """Closed-loop acceptance of the simulator: the paper's claims, determinism, CLI and logs."""
 
+import csv
 import json
+import statistics
 
 import numpy as np
 import pytest
@@ -373,3 +375,36 @@ def test_short_run_samples_the_start_of_the_same_reference(kind):
     for name in ("x_m", "dx_m_s", "q_rad"):
         assert np.array_equal(getattr(head, name), getattr(full, name)[:4000])
     assert head.motion_end_s == full.motion_end_s
+
+
+def test_compare_over_seeds_on_dask_gives_medians_and_ranges(tmp_path):
+    """--seeds on a local Dask cluster: one CSV row per run, equal to the single run of its
+    seed; the table has each pair's median and range over the seeds."""
+    out = tmp_path / "cmp"
+    argv = ["--out", str(out), "--robots", "pantograph", "--methods", "smo,smith"]
+    argv += ["--seeds", "0,1", "--workers", "2", "--no-plots"]
+    argv += ["--set", "reference.draw_s=2", "--set", "reference.hold_s=1"]
+    assert compare_main(argv) == 0
+    with (out / "compare.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["method"], r["seed"]) for r in rows] == [
+        ("smo", "0"), ("smo", "1"), ("smith", "0"), ("smith", "1")
+    ]  # fmt: skip
+    sets = ["reference.draw_s=2", "reference.hold_s=1"]
+    for r in rows:
+        single = _summary(r["method"], sets, seed=int(r["seed"]))
+        assert float(r["delay_aligned_rms_rad"]) == single["delay_aligned_rms_rad"]
+    table = (out / "compare.md").read_text().splitlines()
+    assert len(table) == 4  # header, rule, one line per method
+    smo = [float(r["delay_aligned_rms_rad"]) for r in rows if r["method"] == "smo"]
+    lo, hi = min(smo), max(smo)
+    assert f"{statistics.median(smo):.3g} [{lo:.3g}, {hi:.3g}]" in table[2]
+    stable = sum(r["stable"] == "True" for r in rows if r["method"] == "smo")
+    assert f"| {stable}/2 |" in table[2]
+
+
+def test_compare_bad_seeds_is_one_line_exit_2(tmp_path, capsys):
+    assert compare_main(["--out", str(tmp_path), "--seeds", "0,x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "--seeds" in err[0]
