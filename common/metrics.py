@@ -113,6 +113,7 @@ RECOVERY_HOLD_S = 0.2
 # The contact keys printed after them when a run has them (an object, a force method).
 FORCE_SUMMARY_KEYS = (
     "force_target_ratio",
+    "force_ideal_ratio",
     "presses",
     "force_error_rms_n",
     "force_error_fb_rms_n",
@@ -531,8 +532,8 @@ def _farthest(x: np.ndarray, x0: np.ndarray) -> float:
 
 # A contact is a force on the slave's handle above this. [N]
 CONTACT_N = 0.05
-# A method whose mean contact force over the hold is under this share of the press's
-# target does not press (it is never reported as a best baseline). [-]
+# A method whose mean contact force over the hold is under this share of what a
+# transparent teleoperator reaches does not press (never reported as a best baseline). [-]
 PRESSING_RATIO = 0.5
 # With an object: a stable run stays out of it by less than this. [m]
 STABLE_PENETRATION_M = 0.02

@@ -95,13 +95,20 @@ def assemble(
         summary.update(force, environment=config.environment.kind)
         if config.environment.kind != "free":
             target = config.reference.press_force_n
+            k_env = config.environment.contact[0]
+            k_hand = config.operator.stiffness_n_per_m
+            # a transparent teleoperator (no delay): the hand's spring in series with the
+            # object's, driven by the press's intended depth target / k_hand
+            ideal = target * k_env / (k_env + k_hand)
             mean = force.get("contact_force_mean_n", math.nan)
-            ratio = mean / target if mean is not None and math.isfinite(mean) else math.nan
+            finite = mean is not None and math.isfinite(mean)
             summary.update(
                 contact_force_target_n=target,
-                force_target_ratio=ratio,
-                presses=bool(ratio >= PRESSING_RATIO),
-                environment_stiffness_n_per_m=config.environment.contact[0],
+                contact_force_ideal_n=ideal,
+                force_target_ratio=mean / target if finite else math.nan,
+                force_ideal_ratio=mean / ideal if finite else math.nan,
+                presses=bool(finite and mean >= PRESSING_RATIO * ideal),
+                environment_stiffness_n_per_m=k_env,
                 stable=contact_stable(summary, force, finished),
             )
     return summary

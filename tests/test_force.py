@@ -206,7 +206,9 @@ def test_force_measures_tell_pressing_from_not_pressing():
     for s in runs.values():
         target = s["contact_force_target_n"]
         assert s["force_target_ratio"] == pytest.approx(s["contact_force_mean_n"] / target)
-        assert s["presses"] is (s["force_target_ratio"] >= 0.5)
+        # the hand's spring (409 N/m) in series with the wall's: 1.76 N of the 2 N asked
+        assert s["contact_force_ideal_n"] == pytest.approx(2.0 * 3000 / (3000 + 409), rel=0.01)
+        assert s["presses"] is (s["force_ideal_ratio"] >= 0.5)
         assert s["environment_stiffness_n_per_m"] == 3000.0
     assert runs["wave"]["presses"] is False
     assert runs["wave"]["force_error_rms_n"] < runs["tdpa"]["force_error_rms_n"]  # the trap

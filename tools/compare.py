@@ -45,7 +45,8 @@ from tools.cli import add_delay_arguments, resolve_profiles, summary_cell
 PROG = "teleop-compare"
 COLUMNS = ("robot", "method", "seed", *SUMMARY_KEYS)
 CONTACT_COLUMNS = (
-    "robot", "environment", "method", "seed", "force_target_ratio", "presses", "force_error_rms_n",
+    "robot", "environment", "method", "seed", "force_target_ratio", "force_ideal_ratio",
+    "presses", "force_error_rms_n",
     "force_error_fb_rms_n", "force_error_max_n", "displayed_stiffness_n_per_m",
     "environment_stiffness_n_per_m", "penetration_max_m", "contact_force_mean_n",
     "display_force_mean_n", "contact_losses", "contact_losses_late", "rfob_error_rms_n",
