@@ -375,6 +375,10 @@ class ReceiverConfig:
     reanchor_gap_s: float = 0.02
     # Transit statistics gathered before the first message is played. [s]
     prime_s: float = 0.05
+    # The statistics window once head-of-line blocking (in-order delivery releasing a
+    # burst) was seen: a few of an ordered link's stalls, so that the target does not
+    # climb and fall with each one (at least window_s). [s]
+    in_order_window_s: float = 4.0
 
     def __post_init__(self) -> None:
         if self.playout not in PLAYOUTS:
@@ -394,6 +398,7 @@ class ReceiverConfig:
         _finite("receiver.max_added_s", self.max_added_s, positive=True)
         _finite("receiver.reanchor_gap_s", self.reanchor_gap_s, positive=True)
         _finite("receiver.prime_s", self.prime_s, nonneg=True)
+        _finite("receiver.in_order_window_s", self.in_order_window_s, positive=True)
 
 
 @dataclass(frozen=True)

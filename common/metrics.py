@@ -187,8 +187,8 @@ def grows(thirds: dict[str, list[float]]) -> bool:
     A slave at rest in the last third (peak speed under ``GROWTH_SPEED_FLOOR_RAD_S``) does
     not grow: with the master still the error cannot grow without motion (it may settle
     onto an offset from below). Otherwise the motion grows if the peak speed rises from
-    third to third, or no later third has decayed below ``DECAY_SPEED_RATIO`` times the
-    first's (a sustained oscillation), or the peak error rises from third to third beyond
+    third to third, or no third has decayed below ``DECAY_SPEED_RATIO`` times the one
+    before it (a sustained oscillation), or the peak error rises from third to third beyond
     ``GROWTH_ERROR_TOLERANCE`` and ``GROWTH_ERROR_FLOOR_RAD`` and is still at least half of
     the last third's peak when the hold ends (a drift). A single transient late in the hold
     (a correction arriving) rises after a decay, and bumps that die out by the end (gaps of
@@ -202,7 +202,7 @@ def grows(thirds: dict[str, list[float]]) -> bool:
     if v3 <= GROWTH_SPEED_FLOOR_RAD_S:
         return False
     speed_rises = v1 < v2 < v3
-    speed_stays = min(v2, v3) >= DECAY_SPEED_RATIO * v1
+    speed_stays = v2 >= DECAY_SPEED_RATIO * v1 and v3 >= DECAY_SPEED_RATIO * v2
     error_rises = (
         e1 < e2 < e3
         and e3 > max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)

@@ -107,11 +107,23 @@ def test_in_order_delivery_is_not_a_change_of_the_delay(delay):
     assert s["delay_aligned_rms_rad"] < 0.01
     assert s["delay_aligned_max_rad"] < 0.2
     assert s["final_error_rad"] < 0.05
-    if "0.5" in delay:
-        assert s["stable"]
-    # N(0.8, 0.2) in order: within the bounds, but the growth test sees that the hold is
-    # not quiet at 28 s (the playout's catch-up skips torque commands the master's model
-    # applied, and each correction takes a 3 s round trip): an open defect, not asserted
+    assert s["stable"]
+    assert s["final_error_rad"] < 1e-3
+
+
+def test_in_order_stalls_widen_the_statistics_window():
+    """N(0.8, 0.2) in order: a stall every 2 s or so. A 2 s transit window holds one stall
+    at a time and moved the target up and down with each; the time-stretched torque stream
+    left smo-dc hunting in the final hold (9.6 mrad off at the end, unstable). After the
+    first head-of-line burst the window spans receiver.in_order_window_s (4 s)."""
+    delay = "gaussian:0.8,0.2;ordering=fifo"
+    _, narrow = _sim("smo-dc", delay, sets=["receiver.in_order_window_s=2"])
+    _, wide = _sim("smo-dc", delay)
+    assert not narrow["stable"]
+    assert narrow["final_error_rad"] > 5e-3
+    assert wide["stable"]
+    assert wide["final_error_rad"] < 1e-3
+    assert wide["playout"]["m2s"]["stretch_s"] < narrow["playout"]["m2s"]["stretch_s"]
 
 
 def test_outage_scenario_stops_and_recovers():
@@ -164,7 +176,7 @@ def _params(**kw):
     base = dict(
         period_ns=P, adaptive=True, quantile=0.997, window=2000, margin_ns=2 * P,
         max_rate=0.1, deadband_ns=5 * P, deadband_spread=0.25, max_added_ns=2000 * P,
-        reanchor_gap_ns=20 * P, bridge=20, prime_ns=50 * P,
+        reanchor_gap_ns=20 * P, bridge=20, prime_ns=50 * P, in_order_window=4000,
     )  # fmt: skip
     base.update(kw)
     return PlayoutParams(**base)

@@ -130,6 +130,8 @@ def test_a_run_cut_before_its_hold_is_judged_on_the_bounds():
             },
             False,
         ),
+        # a quiet first third, a transient in the middle that decays (fifo N(0.5, 0.1))
+        ({"error_rad": [3.8e-4, 4.4e-4, 3.7e-5], "speed_rad_s": [2.9e-4, 3.5e-3, 1.13e-3]}, False),
         # one transient late in the hold, after a decay (a correction arriving)
         ({"error_rad": [4e-3, 1e-3, 3e-3], "speed_rad_s": [0.02, 0.004, 0.015]}, False),
         # numerical noise of a settled run

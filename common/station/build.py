@@ -148,6 +148,7 @@ def playout_params(config: Config) -> PlayoutParams:
         # a run of missing messages shorter than a gap is bridged by the blend
         bridge=max(1, round(r.reanchor_gap_s * NS_PER_S / p)),
         prime_ns=round(r.prime_s * NS_PER_S),
+        in_order_window=max(1, round(max(r.in_order_window_s, r.window_s) * NS_PER_S / p)),
     )
 
 

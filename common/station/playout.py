@@ -112,6 +112,10 @@ class PlayoutParams:
     reanchor_gap_ns: Int  # a gap at least this long ends with a re-anchor [ns]
     bridge: Int  # a blend bridges at most this many missing messages [-]
     prime_ns: Int  # statistics gathered before the first release [ns]
+    # messages in the transit statistics once head-of-line blocking was seen: an ordered
+    # transport's stalls are rarer than ``window``, and a window that holds one stall at a
+    # time moves the target up and down with each (time-stretching the stream) [-]
+    in_order_window: Int
 
 
 @cython.cclass
@@ -145,6 +149,7 @@ class Playout:
     _items: dict  # seq -> (message, arrival time [ns])
     _fifo: Any  # relative transits in arrival order (deque)
     _sorted: list  # the same, sorted
+    _window: Int  # messages kept in them (params.window, or in_order_window after a stall)
     # counters (common.messages.PlayoutState fields)
     received: Int
     late: Int
@@ -195,6 +200,7 @@ class Playout:
         self._items = {}
         self._fifo = deque()
         self._sorted = []
+        self._window = self.params.window
 
     @cython.ccall
     def record(self, stamp_ns: Int, seq: Int, direction: Int) -> PlayoutState:
@@ -266,7 +272,7 @@ class Playout:
         ordered = self._sorted
         fifo.append(d)
         insort(ordered, d)
-        if len(fifo) > self.params.window:
+        while len(fifo) > self._window:
             old = fifo.popleft()
             del ordered[bisect_left(ordered, old)]
 
@@ -377,8 +383,9 @@ class Playout:
                     # All late, but they came together, as an ordered transport releases
                     # what waited behind a late message (head-of-line blocking): the delay
                     # did not change. Play on from the hold (nothing skipped); their
-                    # transits are in the statistics, so the target makes room for them.
-                    pass
+                    # transits are in the statistics, so the target makes room for them,
+                    # and from now on the statistics span several such stalls.
+                    self._window = p.in_order_window
                 else:
                     # Every one of them is late on it: the delay went up. Re-anchor on
                     # the first message after the gap, with the headroom of the delay
