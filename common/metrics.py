@@ -167,6 +167,8 @@ def hold_thirds(
         "error_rad": [peak(err[p]) for p in parts],
         "speed_rad_s": [peak(speed[p]) for p in parts],
         "end_error_rad": float(tail[-1]) if tail.size else math.nan,
+        # the last tenth of the hold: is the motion still there when the run ends?
+        "end_speed_rad_s": peak(speed[idx[-max(1, idx.size // 10) :]]),
     }
 
 
@@ -190,19 +192,25 @@ def grows(thirds: dict[str, list[float]]) -> bool:
     third to third, or no third has decayed below ``DECAY_SPEED_RATIO`` times the one
     before it (a sustained oscillation), or the peak error rises from third to third beyond
     ``GROWTH_ERROR_TOLERANCE`` and ``GROWTH_ERROR_FLOOR_RAD`` and is still at least half of
-    the last third's peak when the hold ends (a drift). A single transient late in the hold
+    the last third's peak when the hold ends (a drift). A rising or persisting speed counts
+    only if the motion is still there in the hold's last tenth (at least half the last
+    third's peak speed). A single transient late in the hold
     (a correction arriving) rises after a decay, and bumps that die out by the end (gaps of
     a lossy link in the hold) do not persist: neither is growth.
     """
     e1, e2, e3 = thirds["error_rad"]
     v1, v2, v3 = thirds["speed_rad_s"]
     end = thirds.get("end_error_rad", e3)
-    if not all(math.isfinite(x) for x in (e1, e2, e3, v1, v2, v3, end)):
+    end_speed = thirds.get("end_speed_rad_s", v3)
+    if not all(math.isfinite(x) for x in (e1, e2, e3, v1, v2, v3, end, end_speed)):
         return True  # nothing to compare with: not shown to decay
     if v3 <= GROWTH_SPEED_FLOOR_RAD_S:
         return False
-    speed_rises = v1 < v2 < v3
-    speed_stays = v2 >= DECAY_SPEED_RATIO * v1 and v3 >= DECAY_SPEED_RATIO * v2
+    # a motion that grows or persists is still there in the hold's last tenth; one that
+    # a gap started late in the hold and that died out before the end is not
+    persists = end_speed >= 0.5 * v3
+    speed_rises = v1 < v2 < v3 and persists
+    speed_stays = v2 >= DECAY_SPEED_RATIO * v1 and v3 >= DECAY_SPEED_RATIO * v2 and persists
     error_rises = (
         e1 < e2 < e3
         and e3 > max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)

@@ -134,6 +134,17 @@ def test_a_run_cut_before_its_hold_is_judged_on_the_bounds():
         ({"error_rad": [3.8e-4, 4.4e-4, 3.7e-5], "speed_rad_s": [2.9e-4, 3.5e-3, 1.13e-3]}, False),
         # one transient late in the hold, after a decay (a correction arriving)
         ({"error_rad": [4e-3, 1e-3, 3e-3], "speed_rad_s": [0.02, 0.004, 0.015]}, False),
+        # a gap late in the hold: the re-engaging slave's speed rises third to third but
+        # has died out by the end (smo-dc, 1 s bursts at 10 % loss, seed 1)
+        (
+            {
+                "error_rad": [1e-5, 2e-4, 3e-4],
+                "speed_rad_s": [8.4e-6, 1.05e-3, 4.5e-3],
+                "end_error_rad": 2.4e-5,
+                "end_speed_rad_s": 1e-5,
+            },
+            False,
+        ),
         # numerical noise of a settled run
         ({"error_rad": [1e-9, 2e-9, 3e-9], "speed_rad_s": [1e-7, 2e-7, 3e-7]}, False),
         # no master row to compare with in a third: not shown to decay
