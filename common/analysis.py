@@ -47,12 +47,11 @@ from common.channel.spec import profile_from_dict
 from common.metrics import (
     ERROR_KEYS,
     GAP_SUMMARY_KEYS,
-    SETTLED_ERROR_RAD,
     delay_stats,
     hold_min_s,
     hold_thirds,
-    stability,
     tracking_metrics,
+    verdict_keys,
 )
 from common.units import NS_PER_S
 
@@ -451,12 +450,10 @@ class _StreamedTracking:
             in_hold = (rec[:, 0] >= 0) & (rec[:, 0] * self.dt_s >= hold_start_s)
             min_s = hold_min_s(network_delay_s)
             thirds = hold_thirds(rec[:, 1], rec[:, 2], in_hold, self.dt_s, min_s)
-        stable, basis = stability(finished, finite, aligned_max, final_aligned, thirds)
-        diverged_at = (
-            self.M * self.dt_s
-            if not finished
-            else (self.first_bad * self.dt_s if self.first_bad is not None else None)
-        )
+        verdict = verdict_keys(
+            finished, finite, aligned_max, final_aligned, final, thirds, self.M * self.dt_s,
+            self.first_bad * self.dt_s if self.first_bad is not None else None,
+        )  # fmt: skip
         out = {
             "delay_aligned_rms_rad": al.rms(),
             "delay_aligned_max_rad": aligned_max,
@@ -469,16 +466,13 @@ class _StreamedTracking:
             "prediction_rms_rad": self.pred.rms(),
             "effort_rms_nm": self.effort.rms(),
             "hold_s": self.holds * self.dt_s,
-            "stable": stable,
-            "settled": bool(stable and final < SETTLED_ERROR_RAD),
-            "stability": basis,
-            "diverged_at_s": diverged_at,
+            **verdict,
             "sim_duration_s": self.M * self.dt_s,
             "unaligned_rows": self.unaligned,
             # the gaps need the whole run's rows (exact mode)
             **dict.fromkeys(GAP_SUMMARY_KEYS),
         }
-        if diverged_at is not None:
+        if verdict["diverged_at_s"] is not None:
             out.update(dict.fromkeys(ERROR_KEYS))
         return out
 

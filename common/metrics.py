@@ -147,9 +147,9 @@ def hold_thirds(
         min_s: the shortest hold that can be judged (:func:`hold_min_s`). [s]
 
     Returns:
-        ``{"error_rad": [first, second, third], "speed_rad_s": [...], "end_error_rad": e}``
-        (the thirds' peaks and the error of the hold's last period), or None if the hold is
-        shorter than ``min_s``.
+        ``{"error_rad": [first, second, third], "speed_rad_s": [...], "end_error_rad": e,
+        "end_speed_rad_s": v}`` (the thirds' peaks, the error of the hold's last period and
+        the peak speed over its last tenth), or None if the hold is shorter than ``min_s``.
     """
     idx = np.flatnonzero(in_hold)
     if idx.size < max(3, round(min_s / dt_s)):
@@ -238,6 +238,40 @@ def stability(
         within = aligned_max < STABLE_MAX_ERROR_RAD and final_aligned < STABLE_FINAL_ERROR_RAD
         return bool(bounded and within), {"basis": "bounds"}
     return bool(bounded and not grows(thirds)), {"basis": "hold", **thirds}
+
+
+def verdict_keys(
+    finished: bool,
+    finite: bool,
+    aligned_max: float,
+    final_aligned: float,
+    final: float,
+    thirds: dict[str, list[float]] | None,
+    duration_s: float,
+    first_bad_s: float | None,
+) -> dict[str, Any]:
+    """``stable``, ``settled``, ``stability`` and ``diverged_at_s`` of a run.
+
+    Args:
+        finished: False if the run stopped early (it diverged at ``duration_s``).
+        finite: all states finite.
+        aligned_max: the largest delay-aligned error. [rad]
+        final_aligned: the last delay-aligned error. [rad]
+        final: ``final_error_rad``. [rad]
+        thirds: :func:`hold_thirds` of the final hold (None: none long enough).
+        duration_s: the run's length. [s]
+        first_bad_s: when the slave's states first became non-finite (None: never). [s]
+
+    Returns:
+        The keys; the caller nulls :data:`ERROR_KEYS` when ``diverged_at_s`` is set.
+    """
+    stable, basis = stability(finished, finite, aligned_max, final_aligned, thirds)
+    return {
+        "stable": stable,
+        "settled": bool(stable and final < SETTLED_ERROR_RAD),
+        "stability": basis,
+        "diverged_at_s": duration_s if not finished else first_bad_s,
+    }
 
 
 def joint_speed(q: np.ndarray, dt_s: float) -> np.ndarray:
@@ -395,11 +429,11 @@ def tracking_metrics(
         in_hold[valid] = pos * dt_s >= hold_start_s
         speed = joint_speed(q_s, dt_s)
         thirds = hold_thirds(err, speed, in_hold, dt_s, hold_min_s(network_delay_s))
-    stable, basis = stability(finished, finite, aligned_max, final_aligned, thirds)
     bad_rows = np.flatnonzero(~np.isfinite(q_s).all(axis=1)) if len(q_s) else np.array([])
-    diverged_at = (
-        len(q_s) * dt_s if not finished else (float(bad_rows[0]) * dt_s if bad_rows.size else None)
-    )
+    verdict = verdict_keys(
+        finished, finite, aligned_max, final_aligned, final, thirds, len(q_s) * dt_s,
+        float(bad_rows[0]) * dt_s if bad_rows.size else None,
+    )  # fmt: skip
     out = {
         "delay_aligned_rms_rad": _rms(e_aligned),
         "delay_aligned_max_rad": aligned_max,
@@ -411,14 +445,11 @@ def tracking_metrics(
         "prediction_rms_rad": _rms(pred),
         "effort_rms_nm": _rms(tau_s),
         "hold_s": hold * dt_s,
-        "stable": stable,
-        "settled": bool(stable and final < SETTLED_ERROR_RAD),
-        "stability": basis,
-        "diverged_at_s": diverged_at,
+        **verdict,
         "sim_duration_s": len(q_s) * dt_s,
         **gaps,
     }
-    if diverged_at is not None:
+    if verdict["diverged_at_s"] is not None:
         out.update(dict.fromkeys(ERROR_KEYS))
     return out
 

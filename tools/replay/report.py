@@ -221,7 +221,7 @@ def _scenarios(logs: Sequence[LogFile]) -> dict[str, Scenario]:
     return out
 
 
-def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, Any]:
+def log_force_metrics(config: Any, reference: Any, force_m: dict, force_s: list) -> dict[str, Any]:
     """The contact metrics (``common.metrics.force_metrics``) of a log's state records."""
     n = max(force_m) + 1 if force_m else 0
     m = np.full((n, 6), np.nan)
@@ -229,8 +229,6 @@ def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, An
         m[seq] = row
     m_x = m[:, 4:6]
     sl = np.asarray(force_s, dtype=float).reshape(-1, 8)
-    robot = device_robot(config, "master")
-    reference = reference_from_config(config, robot)
     # the row of the slave period whose feedback the master displayed, by master seq
     seqs = sl[:, 7]
     fb_seq = np.where(np.isfinite(m[:, 3]), m[:, 3], -1.0)
@@ -248,7 +246,7 @@ def log_force_metrics(config: Any, force_m: dict, force_s: list) -> dict[str, An
 
 
 def network_delays(
-    facts: dict[str, Any], delays: dict[str, an.DelayAccumulator]
+    facts: dict[str, Any], realized: dict[str, dict[str, Any]]
 ) -> dict[str, float | None]:
     """The network's median one-way delay by direction. [s]
 
@@ -262,7 +260,7 @@ def network_delays(
         if isinstance(drawn, dict):
             out[d] = drawn.get("p50_s")
         else:
-            out[d] = delays[d].stats().get("percentiles_s", {}).get("p50")
+            out[d] = realized[d].get("percentiles_s", {}).get("p50")
     return out
 
 
@@ -286,13 +284,15 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
     period_s = config.run.dt_s if config is not None else 1e-3
     last = acc["last_playout"]
     playout = (playout_summary(last["m2s"], period_s), playout_summary(last["s2m"], period_s))
-    force = None
-    if config is not None and acc["force_s"]:
-        force = log_force_metrics(config, acc["force_m"], acc["force_s"])
-    network = network_delays(facts, acc["delays"])
-    hold = None
+    reference = None
     if config is not None:
-        hold = hold_start_s(reference_from_config(config, device_robot(config, "master")))
+        reference = reference_from_config(config, device_robot(config, "master"))
+    force = None
+    if reference is not None and acc["force_s"]:
+        force = log_force_metrics(config, reference, acc["force_m"], acc["force_s"])
+    realized = {d: acc["delays"][d].stats() for d in ("m2s", "s2m")}
+    network = network_delays(facts, realized)
+    hold = hold_start_s(reference) if reference is not None else None
     tracking = collector.result(finished, hold_start_s=hold, network_delay_s=network["m2s"])
     summary = assemble(
         tracking, playout=playout, force=force, config=config, finished=finished,
@@ -319,13 +319,11 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
             summary["rejected_commands"] = int(acc["last_slave"].rejected_total)
     elif acc["last_slave"] is not None:
         summary["slave_rejected_total"] = int(acc["last_slave"].rejected_total)
-    realized = {}
     for d in ("m2s", "s2m"):
-        entry = acc["delays"][d].stats()
+        entry = realized[d]
         entry["configured"] = an.profile_moments(profiles.get(d))
         if d in prof_objs:
             entry["configured"]["bound_s"] = delay_upper_bound_s(prof_objs[d])
-        realized[d] = entry
     summary["realized_delay"] = realized
     relay = {}
     for d, accs in acc["relay"].items():
