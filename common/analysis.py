@@ -212,6 +212,8 @@ class TrackingCollector:
         *,
         hold_start_s: float | None = None,
         network_delay_s: float | None = None,
+        resolution_rad: float = 0.0,
+        noisy: bool = False,
     ) -> dict[str, Any]:
         """``tracking_metrics`` keys plus ``metrics_mode`` (``exact`` or ``streamed``).
 
@@ -220,9 +222,13 @@ class TrackingCollector:
             hold_start_s: when the master's motion ended (None: no final hold). [s]
             network_delay_s: the network's median one-way delay, master to slave (the
                 stations' clocks must agree: one host, or synchronized clocks). [s]
+            resolution_rad: the slave's encoder resolution (0: exact angles). [rad]
+            noisy: the sensors add noise-like errors (``common.metrics.grows``).
         """
         if self._stream is not None:
-            out = self._stream.result(finished, hold_start_s, network_delay_s)
+            out = self._stream.result(
+                finished, hold_start_s, network_delay_s, resolution_rad, noisy
+            )
             out["metrics_mode"] = "streamed"
             return out
         a = self.arrays()
@@ -243,6 +249,8 @@ class TrackingCollector:
             network_delay_s=network_delay_s,
             master_stamp_ns=a["master_stamp_by_seq_ns"],
             slave_stamp_ns=a["slave_stamp_ns"],
+            resolution_rad=resolution_rad,
+            noisy=noisy,
         )
         out["metrics_mode"] = "exact"
         return out
@@ -303,8 +311,9 @@ class _StreamedTracking:
         self.pos_last = -1.0  # the position of the last row whose playout moved
         self.pos_since = 0  # rows since then
         self._buf: list[list[Any]] = [[], [], [], [], []]
-        # the last rows' (aligned position, error, joint speed), for the final hold's test
-        self.recent: deque[tuple[float, float, float]] = deque(maxlen=self.RECENT_ROWS)
+        # the last rows' (aligned position, error, joint speed, q0, q1), for the final
+        # hold's test
+        self.recent: deque[tuple[float, ...]] = deque(maxlen=self.RECENT_ROWS)
         self.prev_q: tuple[float, float] | None = None
         self.first_bad: int | None = None  # the first slave row with a non-finite position
 
@@ -406,7 +415,7 @@ class _StreamedTracking:
         prev = self.prev_q
         speed = 0.0 if prev is None else max(abs(q0 - prev[0]), abs(q1 - prev[1])) / self.dt_s
         self.prev_q = (q0, q1)
-        self.recent.append((j, row_err, speed))
+        self.recent.append((j, row_err, speed, q0, q1))
         if not no_command:
             self.started = True
         elif self.started:
@@ -433,6 +442,8 @@ class _StreamedTracking:
         finished: bool,
         hold_start_s: float | None = None,
         network_delay_s: float | None = None,
+        resolution_rad: float = 0.0,
+        noisy: bool = False,
     ) -> dict[str, Any]:
         self._drain(final=True)
         self._flush()
@@ -449,10 +460,11 @@ class _StreamedTracking:
             rec = np.asarray(self.recent, dtype=np.float64)
             in_hold = (rec[:, 0] >= 0) & (rec[:, 0] * self.dt_s >= hold_start_s)
             min_s = hold_min_s(network_delay_s)
-            thirds = hold_thirds(rec[:, 1], rec[:, 2], in_hold, self.dt_s, min_s)
+            thirds = hold_thirds(rec[:, 1], rec[:, 2], in_hold, self.dt_s, min_s, rec[:, 3:5])
         verdict = verdict_keys(
             finished, finite, aligned_max, final_aligned, final, thirds, self.M * self.dt_s,
-            self.first_bad * self.dt_s if self.first_bad is not None else None,
+            self.first_bad * self.dt_s if self.first_bad is not None else None, resolution_rad,
+            noisy,
         )  # fmt: skip
         out = {
             "delay_aligned_rms_rad": al.rms(),

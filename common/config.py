@@ -51,6 +51,9 @@ class RunConfig:
     duration_s: float = 0.0
     # Control loop rate of both stations. [Hz]
     rate_hz: float = 1000.0
+    # The named condition (``--condition``: conditions/NAME.toml or a file's stem) applied
+    # before the configuration file and ``--set``; "ideal" is the defaults.
+    condition: str = "ideal"
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
@@ -107,6 +110,52 @@ class DeviceConfig:
                 _finite(name, v)
         for v in self.coulomb_nm:
             _finite("coulomb_nm", v, nonneg=True)
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """What the simulated devices' sensors and drivers make of the true state.
+
+    The defaults are ideal sensors: exact joint angles and velocities, a noiseless handle
+    force sensor, the torque applied the moment it is computed. A real driver
+    (``--device``) reports its own sensors; these settings model them in simulation.
+    """
+
+    # Encoder counts per joint revolution; the angles are quantized to 2 pi / cpr. 0: exact
+    # angles. [1/rev]
+    encoder_cpr: int = 0
+    # Velocity by differentiating the (quantized) angle, low-passed at this cut-off
+    # (first order, exact discretization); 0: the true velocity. [Hz]
+    velocity_cutoff_hz: float = 0.0
+    # Standard deviation of the white noise of each axis of the handle force sensors (the
+    # master's hand force, the slave's with force.source = "sensor"). [N]
+    force_noise_std_n: float = 0.0
+    # The torque computed in a period reaches the motor this many periods later (the
+    # computation and the amplifier's latency; 0: in the same period). [-]
+    compute_delay_periods: int = 0
+
+    def __post_init__(self) -> None:
+        if self.encoder_cpr < 0:
+            raise UserError(f"sensors.encoder_cpr must be >= 0 (0: exact), got {self.encoder_cpr}")
+        if 0 < self.encoder_cpr < 16:
+            raise UserError(f"sensors.encoder_cpr must be 0 or >= 16, got {self.encoder_cpr}")
+        _finite("sensors.velocity_cutoff_hz", self.velocity_cutoff_hz, nonneg=True)
+        _finite("sensors.force_noise_std_n", self.force_noise_std_n, nonneg=True)
+        if not 0 <= self.compute_delay_periods <= 100:
+            raise UserError(
+                f"sensors.compute_delay_periods must be within 0..100, got "
+                f"{self.compute_delay_periods}"
+            )
+
+    @property
+    def noisy(self) -> bool:
+        """Whether the sensors add noise-like errors (quantization, force noise)."""
+        return self.encoder_cpr > 0 or self.force_noise_std_n > 0.0
+
+    @property
+    def step_rad(self) -> float:
+        """The encoders' resolution, 2 pi / encoder_cpr (0: exact angles). [rad]"""
+        return 2.0 * math.pi / self.encoder_cpr if self.encoder_cpr > 0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -447,6 +496,7 @@ class Config:
     run: RunConfig = field(default_factory=RunConfig)
     master: DeviceConfig = field(default_factory=DeviceConfig)
     slave: DeviceConfig = field(default_factory=DeviceConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
     nominal: NominalConfig = field(default_factory=NominalConfig)
     dob: DobConfig = field(default_factory=DobConfig)
     smo: SmoConfig = field(default_factory=SmoConfig)
@@ -470,6 +520,12 @@ class Config:
             object.__setattr__(self, "pantograph", PantographParams())
         if self.scara is None:
             object.__setattr__(self, "scara", ScaraParams())
+        nyquist_hz = 0.5 * self.run.rate_hz
+        if self.sensors.velocity_cutoff_hz >= nyquist_hz:
+            raise UserError(
+                f"sensors.velocity_cutoff_hz must be below half the loop rate "
+                f"({nyquist_hz:g} Hz), got {self.sensors.velocity_cutoff_hz:g}"
+            )
 
     @property
     def robot_params(self) -> Any:
@@ -601,17 +657,26 @@ def resolve(
     sets: list[str] | None = None,
     *,
     source: str = "config",
+    condition: tuple[str, str] | None = None,
     **run_overrides: Any,
 ) -> Config:
-    """Defaults, then a configuration file's text, then ``--set`` overrides, then run flags.
+    """Defaults, a condition, a configuration file's text, ``--set`` overrides, run flags.
 
     Args:
         config_text: TOML text of a configuration file, or None.
         sets: ``section.key=value`` overrides.
         source: Where the text came from (for error messages).
+        condition: ``(name, TOML text)`` of a condition (``--condition``), applied first;
+            its name becomes ``run.condition``.
         **run_overrides: ``run`` fields given by flags (None = not given).
     """
-    config = parse_config_text(config_text, source) if config_text is not None else Config()
+    config = Config()
+    if condition is not None:
+        name, text = condition
+        config = parse_config_text(text, f"condition {name}", config)
+        config = dataclasses.replace(config, run=dataclasses.replace(config.run, condition=name))
+    if config_text is not None:
+        config = parse_config_text(config_text, source, config)
     for assignment in sets or []:
         config = apply_set(config, assignment)
     run_changes = {k: v for k, v in run_overrides.items() if v is not None}

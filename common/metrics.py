@@ -59,6 +59,11 @@ GROWTH_ERROR_FLOOR_RAD = 1e-4
 DECAY_SPEED_RATIO = 0.98
 # A slave whose peak speed in the last third is under this is at rest. [rad/s]
 GROWTH_SPEED_FLOOR_RAD_S = 1e-3
+# With quantizing encoders: a slave whose joints span at most this many counts in the last
+# third is at rest, and an error rise must exceed as many counts. [-]
+RESOLUTION_SPAN_COUNTS = 2.0
+# With noisy sensors a rise from third to third counts beyond this times the first. [-]
+NOISY_GROWTH_RATIO = 1.25
 # Without a final hold: the delay-aligned error never exceeds this ... [rad]
 STABLE_MAX_ERROR_RAD = 0.2
 # ... and the final delay-aligned error is under this. [rad]
@@ -135,7 +140,12 @@ def _rms(a: np.ndarray) -> float:
 
 
 def hold_thirds(
-    err: np.ndarray, speed: np.ndarray, in_hold: np.ndarray, dt_s: float, min_s: float = HOLD_MIN_S
+    err: np.ndarray,
+    speed: np.ndarray,
+    in_hold: np.ndarray,
+    dt_s: float,
+    min_s: float = HOLD_MIN_S,
+    q: np.ndarray | None = None,
 ) -> dict[str, list[float]] | None:
     """Peak error and peak joint speed in the three thirds of the final hold.
 
@@ -145,11 +155,14 @@ def hold_thirds(
         in_hold: the periods of the final hold.
         dt_s: loop period. [s]
         min_s: the shortest hold that can be judged (:func:`hold_min_s`). [s]
+        q: the slave's joint positions by period, (M, 2), for the span of each third
+            (None: no span). [rad]
 
     Returns:
         ``{"error_rad": [first, second, third], "speed_rad_s": [...], "end_error_rad": e,
         "end_speed_rad_s": v}`` (the thirds' peaks, the error of the hold's last period and
-        the peak speed over its last tenth), or None if the hold is shorter than ``min_s``.
+        the peak speed over its last tenth), with ``q`` also ``"span_rad"`` (each third's
+        largest joint range, max minus min), or None if the hold is shorter than ``min_s``.
     """
     idx = np.flatnonzero(in_hold)
     if idx.size < max(3, round(min_s / dt_s)):
@@ -163,13 +176,16 @@ def hold_thirds(
 
     parts = np.array_split(idx, 3)
     tail = err[idx][np.isfinite(err[idx])]
-    return {
+    out = {
         "error_rad": [peak(err[p]) for p in parts],
         "speed_rad_s": [peak(speed[p]) for p in parts],
         "end_error_rad": float(tail[-1]) if tail.size else math.nan,
         # the last tenth of the hold: is the motion still there when the run ends?
         "end_speed_rad_s": peak(speed[idx[-max(1, idx.size // 10) :]]),
     }
+    if q is not None:
+        out["span_rad"] = [float(np.max(np.ptp(q[p], axis=0))) for p in parts]
+    return out
 
 
 def hold_min_s(network_delay_s: float | None) -> float:
@@ -183,7 +199,7 @@ def hold_min_s(network_delay_s: float | None) -> float:
     return max(HOLD_MIN_S, HOLD_MIN_ROUND_TRIPS * 2.0 * network_delay_s)
 
 
-def grows(thirds: dict[str, list[float]]) -> bool:
+def grows(thirds: dict[str, list[float]], resolution_rad: float = 0.0, noisy: bool = False) -> bool:
     """Whether the motion over the final hold grows, or fails to die out (module docstring).
 
     A slave at rest in the last third (peak speed under ``GROWTH_SPEED_FLOOR_RAD_S``) does
@@ -197,6 +213,14 @@ def grows(thirds: dict[str, list[float]]) -> bool:
     third's peak speed). A single transient late in the hold
     (a correction arriving) rises after a decay, and bumps that die out by the end (gaps of
     a lossy link in the hold) do not persist: neither is growth.
+
+    With encoders of resolution ``resolution_rad`` (``sensors.encoder_cpr``) the test sees
+    what they can: a slave whose joints span at most ``RESOLUTION_SPAN_COUNTS`` counts in
+    the last third is at rest (a count's flicker is a speed of a count per period, however
+    still the arm), and an error rise must exceed as many counts. With ``noisy`` sensors
+    (quantization, force noise) the motion they drive never dies out and its peaks rise
+    by chance from third to third: the persisting rule is dropped, and a rise counts only
+    beyond ``NOISY_GROWTH_RATIO`` times the first third's peak.
     """
     e1, e2, e3 = thirds["error_rad"]
     v1, v2, v3 = thirds["speed_rad_s"]
@@ -206,14 +230,21 @@ def grows(thirds: dict[str, list[float]]) -> bool:
         return True  # nothing to compare with: not shown to decay
     if v3 <= GROWTH_SPEED_FLOOR_RAD_S:
         return False
+    resolved = RESOLUTION_SPAN_COUNTS * resolution_rad
+    if resolution_rad > 0.0 and "span_rad" in thirds and thirds["span_rad"][2] <= resolved * 1.0001:
+        return False
     # a motion that grows or persists is still there in the hold's last tenth; one that
     # a gap started late in the hold and that died out before the end is not
     persists = end_speed >= 0.5 * v3
-    speed_rises = v1 < v2 < v3 and persists
-    speed_stays = v2 >= DECAY_SPEED_RATIO * v1 and v3 >= DECAY_SPEED_RATIO * v2 and persists
+    ratio = NOISY_GROWTH_RATIO if noisy else 1.0
+    speed_rises = v1 < v2 < v3 and v3 > ratio * v1 and persists
+    speed_stays = (
+        not noisy and v2 >= DECAY_SPEED_RATIO * v1 and v3 >= DECAY_SPEED_RATIO * v2 and persists
+    )
+    tolerance = NOISY_GROWTH_RATIO if noisy else GROWTH_ERROR_TOLERANCE
     error_rises = (
         e1 < e2 < e3
-        and e3 > max(GROWTH_ERROR_TOLERANCE * e1, GROWTH_ERROR_FLOOR_RAD)
+        and e3 > max(tolerance * e1, GROWTH_ERROR_FLOOR_RAD, e1 + resolved)
         and end >= 0.5 * e3
     )
     return bool(speed_rises or speed_stays or error_rises)
@@ -225,6 +256,8 @@ def stability(
     aligned_max: float,
     final_aligned: float,
     thirds: dict[str, list[float]] | None,
+    resolution_rad: float = 0.0,
+    noisy: bool = False,
 ) -> tuple[bool, dict[str, Any]]:
     """The ``stable`` verdict (module docstring) and what it rests on.
 
@@ -237,7 +270,8 @@ def stability(
     if thirds is None:
         within = aligned_max < STABLE_MAX_ERROR_RAD and final_aligned < STABLE_FINAL_ERROR_RAD
         return bool(bounded and within), {"basis": "bounds"}
-    return bool(bounded and not grows(thirds)), {"basis": "hold", **thirds}
+    grown = grows(thirds, resolution_rad, noisy)
+    return bool(bounded and not grown), {"basis": "hold", **thirds}
 
 
 def verdict_keys(
@@ -249,6 +283,8 @@ def verdict_keys(
     thirds: dict[str, list[float]] | None,
     duration_s: float,
     first_bad_s: float | None,
+    resolution_rad: float = 0.0,
+    noisy: bool = False,
 ) -> dict[str, Any]:
     """``stable``, ``settled``, ``stability`` and ``diverged_at_s`` of a run.
 
@@ -261,11 +297,15 @@ def verdict_keys(
         thirds: :func:`hold_thirds` of the final hold (None: none long enough).
         duration_s: the run's length. [s]
         first_bad_s: when the slave's states first became non-finite (None: never). [s]
+        resolution_rad: the encoders' resolution (0: exact angles, :func:`grows`). [rad]
+        noisy: the sensors add noise-like errors (:func:`grows`).
 
     Returns:
         The keys; the caller nulls :data:`ERROR_KEYS` when ``diverged_at_s`` is set.
     """
-    stable, basis = stability(finished, finite, aligned_max, final_aligned, thirds)
+    stable, basis = stability(
+        finished, finite, aligned_max, final_aligned, thirds, resolution_rad, noisy
+    )
     return {
         "stable": stable,
         "settled": bool(stable and final < SETTLED_ERROR_RAD),
@@ -369,6 +409,8 @@ def tracking_metrics(
     network_delay_s: float | None = None,
     master_stamp_ns: np.ndarray | None = None,
     slave_stamp_ns: np.ndarray | None = None,
+    resolution_rad: float = 0.0,
+    noisy: bool = False,
 ) -> dict[str, Any]:
     """Summary metrics.
 
@@ -394,6 +436,9 @@ def tracking_metrics(
         master_stamp_ns: time of each master seq (-1: missing); None: seq k at ``k * dt``
             (the simulator). [ns]
         slave_stamp_ns: time of each slave period; None: period i at ``i * dt``. [ns]
+        resolution_rad: the slave's encoder resolution (0: exact angles, :func:`grows`).
+            [rad]
+        noisy: the sensors add noise-like errors (:func:`grows`).
 
     Returns:
         A dict with :data:`SUMMARY_KEYS` but ``wall_s`` (the caller adds it).
@@ -428,11 +473,11 @@ def tracking_metrics(
         in_hold = valid.copy()
         in_hold[valid] = pos * dt_s >= hold_start_s
         speed = joint_speed(q_s, dt_s)
-        thirds = hold_thirds(err, speed, in_hold, dt_s, hold_min_s(network_delay_s))
+        thirds = hold_thirds(err, speed, in_hold, dt_s, hold_min_s(network_delay_s), q_s)
     bad_rows = np.flatnonzero(~np.isfinite(q_s).all(axis=1)) if len(q_s) else np.array([])
     verdict = verdict_keys(
         finished, finite, aligned_max, final_aligned, final, thirds, len(q_s) * dt_s,
-        float(bad_rows[0]) * dt_s if bad_rows.size else None,
+        float(bad_rows[0]) * dt_s if bad_rows.size else None, resolution_rad, noisy,
     )  # fmt: skip
     out = {
         "delay_aligned_rms_rad": _rms(e_aligned),

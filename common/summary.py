@@ -50,12 +50,13 @@ def simulator_facts(result: SimResult) -> dict[str, Any]:
 
 
 def run_identity(config: Any, delay_specs: dict[str, str | None]) -> dict[str, Any]:
-    """Which run it was: robot, method, reference, seed and each direction's profile."""
+    """Which run it was: robot, method, reference, seed, condition, each direction's profile."""
     return {
         "robot": config.run.robot,
         "method": config.run.method,
         "reference": config.run.reference,
         "seed": config.run.seed,
+        "condition": config.run.condition,
         "delay_m2s": delay_specs.get("m2s"),
         "delay_s2m": delay_specs.get("s2m"),
     }
@@ -167,6 +168,8 @@ def summarize(result: SimResult) -> dict[str, Any]:
         gap_threshold_ns=round(result.config.receiver.reanchor_gap_s * 1e9),
         hold_start_s=hold_start_s(result.reference),
         network_delay_s=network["m2s"],
+        resolution_rad=result.config.sensors.step_rad,
+        noisy=result.config.sensors.noisy,
     )
     cfg = result.config
     specs = {"m2s": format_spec(result.profiles[0]), "s2m": format_spec(result.profiles[1])}

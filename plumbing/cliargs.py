@@ -42,13 +42,19 @@ def _integer(text: str) -> int:
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, whose: str = "") -> None:
-    """``--config FILE.toml`` and the repeatable ``--set SECTION.KEY=VALUE``.
+    """``--condition NAME|FILE``, ``--config FILE.toml``, the repeatable ``--set K=V``.
 
     Args:
         parser: The command's parser.
         whose: Appended to the help texts (e.g. "for both stations").
     """
     suffix = f" {whose}" if whose else ""
+    parser.add_argument(
+        "--condition",
+        metavar="NAME|FILE",
+        help="run condition applied before --config and --set: ideal, realistic, mismatch "
+        f"(conditions/NAME.toml) or a FILE.toml (docs/conditions.md){suffix}",
+    )
     parser.add_argument("--config", metavar="FILE.toml", help=f"TOML configuration file{suffix}")
     parser.add_argument(
         "--set",

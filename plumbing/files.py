@@ -33,10 +33,42 @@ def read_text(path: Path | str, what: str = "file") -> str:
         raise UserError(f"cannot read {what} {str(p)!r}: {reason}") from None
 
 
-def load_config(path: str | None, sets: list[str] | None = None, **run: Any) -> Config:
-    """The configuration of a command: defaults, the TOML file (if any), ``--set``, flags."""
+def load_config(
+    path: str | None, sets: list[str] | None = None, *, condition: str | None = None, **run: Any
+) -> Config:
+    """A command's configuration: defaults, the condition, the TOML file, ``--set``, flags.
+
+    Args:
+        path: ``--config FILE.toml`` (None: none).
+        sets: ``--set SECTION.KEY=VALUE`` overrides.
+        condition: ``--condition NAME|FILE`` (None: the defaults, "ideal").
+        **run: ``run`` fields given by flags (None: not given).
+    """
     text = read_text(path, "config file") if path else None
-    return resolve(text, sets, source=str(path), **run)
+    named = load_condition(condition) if condition else None
+    return resolve(text, sets, source=str(path), condition=named, **run)
+
+
+def load_condition(spec: str) -> tuple[str, str]:
+    """``(name, TOML text)`` of ``--condition NAME|FILE``.
+
+    A NAME is one of the conditions shipped in the ``conditions`` package
+    (``conditions/NAME.toml``); anything ending in ``.toml`` or naming a path is a file,
+    whose stem is its name.
+
+    Raises:
+        UserError: An unknown name, or a file that cannot be read.
+    """
+    from conditions import condition_names, condition_text  # noqa: PLC0415
+
+    if spec.lower().endswith(".toml") or "/" in spec or "\\" in spec:
+        return Path(spec).stem, read_text(spec, "condition file")
+    if spec not in condition_names():
+        raise UserError(
+            f"unknown condition '{spec}' (choose from {', '.join(condition_names())}, "
+            "or give a FILE.toml)"
+        )
+    return spec, condition_text(spec)
 
 
 def load_profiles(spec: str) -> tuple[ChannelProfile, ChannelProfile]:

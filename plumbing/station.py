@@ -179,8 +179,8 @@ def config_of(args: argparse.Namespace, **run: Any) -> Any:
     if args.environment is not None:
         sets.append(f"environment.kind={args.environment}")
     return load_config(
-        args.config, sets, robot=args.robot, rate_hz=args.rate_hz, reference=args.reference,
-        **run,
+        args.config, sets, condition=args.condition, robot=args.robot, rate_hz=args.rate_hz,
+        reference=args.reference, **run,
     )  # fmt: skip
 
 

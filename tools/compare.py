@@ -9,6 +9,10 @@ Usage::
 
     teleop-compare --out DIR [--robots pantograph,scara] [--methods smo,...]
                    [--seeds 0,1,2] [--workers N | --scheduler tcp://HOST:PORT] [--contact]
+                   [--condition ideal,realistic]
+
+``--condition`` takes a comma list here: every pair runs under each condition (the
+``condition`` column; the figures show the first).
 
 With several seeds every (robot, method) pair runs on each seed's delay trace: the CSV has
 one row per run (its ``seed`` column), the Markdown table the median and the range
@@ -43,10 +47,10 @@ from plumbing.files import load_config
 from tools.cli import add_delay_arguments, resolve_profiles, summary_cell
 
 PROG = "teleop-compare"
-COLUMNS = ("robot", "method", "seed", *SUMMARY_KEYS)
+COLUMNS = ("robot", "method", "condition", "seed", *SUMMARY_KEYS)
 CONTACT_COLUMNS = (
-    "robot", "environment", "method", "seed", "force_target_ratio", "force_ideal_ratio",
-    "presses", "force_error_rms_n",
+    "robot", "environment", "method", "condition", "seed", "force_target_ratio",
+    "force_ideal_ratio", "presses", "force_error_rms_n",
     "force_error_fb_rms_n", "force_error_max_n", "displayed_stiffness_n_per_m",
     "environment_stiffness_n_per_m", "penetration_max_m", "contact_force_mean_n",
     "display_force_mean_n", "contact_losses", "contact_losses_late", "rfob_error_rms_n",
@@ -55,7 +59,7 @@ CONTACT_COLUMNS = (
 # The markdown table: the metrics, not the run's duration and wall time.
 TABLE_COLUMNS = tuple(c for c in COLUMNS if c not in ("seed", "sim_duration_s", "wall_s"))
 # What identifies a pair across the seeds.
-PAIR_KEYS = ("robot", "environment", "method")
+PAIR_KEYS = ("robot", "environment", "method", "condition")
 
 
 def build_parser() -> UserErrorParser:
@@ -96,11 +100,11 @@ def build_parser() -> UserErrorParser:
     return p
 
 
-def names(text: str, allowed: Sequence[str], what: str) -> list[str]:
-    """A comma-separated list of names, each one of ``allowed``."""
+def names(text: str, allowed: Sequence[str] | None, what: str) -> list[str]:
+    """A comma-separated list of names, each one of ``allowed`` (None: any)."""
     out = [t.strip() for t in text.split(",") if t.strip()]
     for name in out:
-        if name not in allowed:
+        if allowed is not None and name not in allowed:
             raise UserError(f"unknown {what} '{name}' (choose from {', '.join(allowed)})")
     if not out:
         raise UserError(f"no {what} given")
@@ -119,6 +123,13 @@ def seeds_of(args: argparse.Namespace) -> list[int]:
     return out
 
 
+def conditions_of(args: argparse.Namespace) -> list[str | None]:
+    """``--condition NAME,...``: the conditions to compare (None: the defaults, ideal)."""
+    if not args.condition:
+        return [None]
+    return names(args.condition, None, "condition")
+
+
 def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[Any]]:
     """Run every (robot, method) pair on every seed; returns the summary rows and results."""
     from common.sim import run  # noqa: PLC0415
@@ -134,11 +145,13 @@ def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[A
         load_config(
             args.config,
             [*args.set, *([f"environment.kind={env}"] if env else [])],
+            condition=condition,
             robot=robot,
             method=method,
             reference="press" if args.contact else args.reference,
             seed=seed,
         )
+        for condition in conditions_of(args)
         for robot in robots
         for env in environments
         for method in methods
@@ -215,7 +228,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from tools.plots import plot_compare, plot_paths_grid  # noqa: PLC0415
 
             first = seeds_of(args)[0]
-            plot_compare([r for r in rows if r["seed"] == first], out)
+            condition = rows[0]["condition"]
+            plot_compare(
+                [r for r in rows if (r["seed"], r["condition"]) == (first, condition)], out
+            )
             for robot in {r["robot"] for r in rows}:
                 plot_paths_grid(
                     _results_of(results, robot, first),
@@ -253,8 +269,14 @@ def _write_contact(args: argparse.Namespace, out: Path, rows: list, results: lis
 
 
 def _results_of(results: list[Any], robot: str, seed: int) -> list[Any]:
-    """The runs of one robot on one seed (the figures show the first seed's)."""
-    return [r for r in results if (r.config.run.robot, r.config.run.seed) == (robot, seed)]
+    """The runs of one robot on one seed, first condition (the figures show those)."""
+    condition = results[0].config.run.condition
+    return [
+        r
+        for r in results
+        if (r.config.run.robot, r.config.run.seed, r.config.run.condition)
+        == (robot, seed, condition)
+    ]
 
 
 def _seeds_text(args: argparse.Namespace) -> str:

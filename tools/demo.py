@@ -415,6 +415,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.rt_priority > 0:
         common += ["--rt-priority", str(args.rt_priority)]
         relay_cmd += ["--rt-priority", str(args.rt_priority)]
+    if args.condition:
+        common += ["--condition", args.condition]
     if args.config:
         common += ["--config", args.config]
     slave_cmd = [py, "-m", "slave_station.station", *common, "--record", str(out / "slave.mcap")]
@@ -535,8 +537,9 @@ def main(argv: list[str] | None = None) -> int:
         load_profiles(args.delay)
         # validate the whole configuration (the press reference needs its object) here
         config = load_config(
-            args.config, [*args.set, f"environment.kind={args.environment}"], robot=args.robot,
-            method=args.method, reference=args.reference,
+            args.config, [*args.set, f"environment.kind={args.environment}"],
+            condition=args.condition, robot=args.robot, method=args.method,
+            reference=args.reference,
         )  # fmt: skip
         reference_from_config(config, device_robot(config, "master"))
         return run(args)

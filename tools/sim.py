@@ -74,6 +74,7 @@ def simulate(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     config = load_config(
         args.config,
         environment_sets(args),
+        condition=args.condition,
         robot=args.robot,
         method=args.method,
         reference=args.reference,

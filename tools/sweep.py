@@ -4,13 +4,14 @@ Usage::
 
     teleop-sweep --methods smo,smo-dc --delays SPEC [SPEC ...] --seeds 0,1 [--robot R]
                  [--grid SECTION.KEY=V1,V2,... ...] [--reference REF] [--duration-s S]
-                 [--config FILE.toml] [--set k=v ...]
+                 [--condition NAME,...] [--config FILE.toml] [--set k=v ...]
                  --out DIR [--workers N | --scheduler tcp://HOST:PORT]
 
-Every case (method x delay x grid point x seed) is one deterministic ``teleop-sim`` run;
+Every case (condition x method x delay x grid point x seed) is one deterministic
+``teleop-sim`` run (``--condition`` takes a comma list of conditions here);
 ``--grid SECTION.KEY=V1,V2`` (repeatable) sweeps any configuration value, as ``--set`` would
 set it (after the ``--set`` overrides). ``DIR/sweep.csv`` has one row per case, in that
-order: ``robot, method, delay, seed`` as given, ``error`` (empty unless the case failed),
+order: ``robot, method, delay, seed, condition`` as given, ``error`` (empty unless the case failed),
 each grid key with its value, then every key of the ``teleop-sim --summary`` JSON of the
 case (nested keys joined with dots, values written as JSON scalars at full precision:
 ``wall_s``, ``realtime_factor`` and ``hot_path`` describe the run, not the case).
@@ -60,13 +61,15 @@ from plumbing.cliargs import (
     positive_float,
     positive_int,
 )
-from plumbing.files import read_text
+from plumbing.files import load_condition, read_text
 from plumbing.realtime import install_shutdown_signals
 from plumbing.supervise import PARENT_PID_ENV, end_with_parent
 from tools.cli import profiles_of
 
 PROG = "teleop-sweep"
-CASE_COLUMNS = ("robot", "method", "delay", "seed", "error", "grid")
+CASE_COLUMNS = ("robot", "method", "delay", "seed", "condition", "error", "grid")
+# The columns read back as text, never as JSON.
+TEXT_COLUMNS = ("robot", "method", "delay", "condition", "error", "grid")
 TEXT_COLUMNS = ("robot", "method", "delay", "error")
 # How long to wait for an existing scheduler to answer. [s]
 CONNECT_TIMEOUT_S = 5.0
@@ -87,6 +90,7 @@ class Case:
     reference: str | None
     duration_s: float | None
     grid: tuple[tuple[str, str], ...] = ()  # this case's (SECTION.KEY, value) of --grid
+    condition: tuple[str, str] | None = None  # (name, TOML text) of --condition
 
 
 def run_case(case: Case) -> dict[str, Any]:
@@ -100,6 +104,7 @@ def run_case(case: Case) -> dict[str, Any]:
         "method": case.method,
         "delay": case.delay,
         "seed": case.seed,
+        "condition": case.condition[0] if case.condition else "ideal",
         "error": "",
         "grid": " ".join(f"{key}={value}" for key, value in case.grid),
         **{key: grid_value(value) for key, value in case.grid},
@@ -112,6 +117,7 @@ def run_case(case: Case) -> dict[str, Any]:
             case.config_text,
             [*case.sets, *(f"{key}={value}" for key, value in case.grid)],
             source=case.config_source,
+            condition=case.condition,
             robot=case.robot,
             method=case.method,
             seed=case.seed,
@@ -160,9 +166,11 @@ def parse_grid(items: Sequence[str]) -> list[tuple[str, list[str]]]:
 
 
 def case_label(row: dict[str, Any]) -> str:
-    """A row's line in the tables and the map: its delay, and its grid point if any."""
+    """A row's line in the tables and the map: its delay, condition and grid point if any."""
     grid = row.get("grid") or ""
-    return f"{row['delay']} {grid}" if grid else row["delay"]
+    condition = row.get("condition") or "ideal"
+    label = row["delay"] if condition == "ideal" else f"{row['delay']} [{condition}]"
+    return f"{label} {grid}" if grid else label
 
 
 def _holds_pairs(key: str) -> bool:
@@ -203,10 +211,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
 
     with path.open(newline="") as f:
         return [
-            {
-                k: (v if k in ("robot", "method", "delay", "error", "grid") else value(v))
-                for k, v in r.items()
-            }
+            {k: (v if k in TEXT_COLUMNS else value(v)) for k, v in r.items()}
             for r in csv.DictReader(f)
         ]
 
@@ -281,15 +286,17 @@ def cases_of(args: argparse.Namespace) -> list[Case]:
         args.set = [*args.set, f"environment.kind={args.environment}"]
     text = read_text(args.config, "config file") if args.config else None
     source = str(args.config) if args.config else "config"
+    named = _list(args.condition, "condition") if args.condition else []
+    conditions = [load_condition(c) for c in named] or [None]
     grid = parse_grid(args.grid)
     points = [
         tuple(zip((k for k, _ in grid), combo, strict=True))
         for combo in itertools.product(*(vals for _, vals in grid))
     ]
     # every --set, grid value and the file are checked before the first case runs
-    for m, point in itertools.product(methods, points):
+    for m, point, cond in itertools.product(methods, points, conditions):
         sets = [*args.set, *(f"{key}={value}" for key, value in point)]
-        resolve(text, sets, source=source, robot=args.robot, method=m)
+        resolve(text, sets, source=source, condition=cond, robot=args.robot, method=m)
     return [
         Case(
             args.robot,
@@ -303,8 +310,11 @@ def cases_of(args: argparse.Namespace) -> list[Case]:
             args.reference,
             args.duration_s,
             point,
+            cond,
         )  # fmt: skip
-        for m, spec, point, seed in itertools.product(methods, args.delays, points, seeds)
+        for cond, m, spec, point, seed in itertools.product(
+            conditions, methods, args.delays, points, seeds
+        )
     ]
 
 

@@ -22,6 +22,11 @@ torque held, ``J dw/dt + b w = tau - tau_dis`` gives exactly
 ``d_k = 0`` exactly, and a constant disturbance is estimated as ``(1 - a^k) tau_dis`` for any
 ``g Ts`` (no ringing at the paper's g = 1000 rad/s with Ts = 1 ms). There is no algebraic
 loop: ``tau_{k-1}`` is the torque that produced ``w_k``.
+
+With a computation delay of ``d`` periods (``sensors.compute_delay_periods``: the torque
+computed in a period reaches the motor ``d`` periods later) the torque that produced ``w_k``
+is the one computed ``d`` periods before ``tau_{k-1}``: the DOB keeps the last ``d``
+torques it was given and pairs each velocity with the one that acted.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import math
 
 import cython
 
-from common.records import Pair
+from common.records import Int, Pair
 
 
 @cython.dataclasses.dataclass
@@ -44,6 +49,7 @@ class DobParams:
     pole: float  # exp(-g Ts) [-]
     alpha: Pair  # exp(-b Ts / J) [-]
     inv_beta: Pair  # b / (1 - alpha) [N m s/rad]
+    delay_periods: Int  # computation delay d between a torque and the motor [-]
 
 
 @cython.dataclasses.dataclass
@@ -52,9 +58,13 @@ class DobState:
 
     tau_hat: Pair  # [N m]
     dq_prev: Pair  # [rad/s]
+    # the last delay_periods torques given, not yet at the motor, oldest first [N m]
+    pending: tuple
 
 
-def dob_params(J_nom: Pair, b_nom: Pair, cutoff_rad_s: float, dt_s: float) -> DobParams:
+def dob_params(
+    J_nom: Pair, b_nom: Pair, cutoff_rad_s: float, dt_s: float, delay_periods: int = 0
+) -> DobParams:
     """Precompute the DOB constants.
 
     Args:
@@ -62,6 +72,7 @@ def dob_params(J_nom: Pair, b_nom: Pair, cutoff_rad_s: float, dt_s: float) -> Do
         b_nom: nominal viscous friction per joint. [N m s/rad]
         cutoff_rad_s: cut-off g of G(s) = g/(s+g). [rad/s]
         dt_s: loop period. [s]
+        delay_periods: periods between a computed torque and the motor (module docstring).
     """
     alpha = []
     inv_beta = []
@@ -82,12 +93,17 @@ def dob_params(J_nom: Pair, b_nom: Pair, cutoff_rad_s: float, dt_s: float) -> Do
         pole=math.exp(-cutoff_rad_s * dt_s),
         alpha=(alpha[0], alpha[1]),
         inv_beta=(inv_beta[0], inv_beta[1]),
+        delay_periods=int(delay_periods),
     )
 
 
 def dob_init(params: DobParams, dq: Pair) -> DobState:
     """State with no disturbance estimated yet and ``dq`` as the last velocity sample."""
-    return DobState(tau_hat=(0.0, 0.0), dq_prev=(float(dq[0]), float(dq[1])))
+    return DobState(
+        tau_hat=(0.0, 0.0),
+        dq_prev=(float(dq[0]), float(dq[1])),
+        pending=((0.0, 0.0),) * params.delay_periods,
+    )
 
 
 @cython.ccall
@@ -97,8 +113,9 @@ def dob_step(params: DobParams, state: DobState, tau_applied_prev: Pair, dq: Pai
     Args:
         params: constants from :func:`dob_params`.
         state: previous state.
-        tau_applied_prev: total torque that acted on the joint during the last period
-            (reference plus compensation, plus any *measured* external torque). [N m]
+        tau_applied_prev: total torque computed for the last period (reference plus
+            compensation, plus any *measured* external torque); with a computation delay
+            the one that acted is taken from the DOB's pending torques. [N m]
         dq: newest joint velocity sample. [rad/s]
 
     Returns:
@@ -112,9 +129,15 @@ def dob_step(params: DobParams, state: DobState, tau_applied_prev: Pair, dq: Pai
     ib1: float = params.inv_beta[1]
     v0: float = dq[0]
     v1: float = dq[1]
-    d0: float = tau_applied_prev[0] - (v0 - al0 * state.dq_prev[0]) * ib0
-    d1: float = tau_applied_prev[1] - (v1 - al1 * state.dq_prev[1]) * ib1
+    acted = tau_applied_prev
+    pending = state.pending
+    if params.delay_periods > 0:
+        pending = pending + (tau_applied_prev,)
+        acted = pending[0]
+        pending = pending[1:]
+    d0: float = acted[0] - (v0 - al0 * state.dq_prev[0]) * ib0
+    d1: float = acted[1] - (v1 - al1 * state.dq_prev[1]) * ib1
     t0: float = a * state.tau_hat[0] + (1.0 - a) * d0
     t1: float = a * state.tau_hat[1] + (1.0 - a) * d1
     tau_hat = (t0, t1)
-    return DobState(tau_hat, (v0, v1)), tau_hat
+    return DobState(tau_hat, (v0, v1), pending), tau_hat

@@ -13,6 +13,12 @@ alike, and a driver for real hardware replaces them without touching the core
   (:mod:`common.control.operator`) pulling its handle along the reference; the reading
   carries the force the handle's sensor measures.
 
+Both read their state through :class:`SensorParams` (``[sensors]``, ``docs/conditions.md``):
+encoders that quantize the angles, a velocity by filtered differentiation of the encoder,
+noise on the handle force sensor, and a computation delay between the reading and the
+torque reaching the motor. The defaults are ideal sensors (the true state, at once); the
+physics (contact, the operator's hand) always sees the true state.
+
 Simulated time counts periods (``k * dt``), so a disturbance is the same function of time
 in the simulator and through the relay.
 """
@@ -46,7 +52,9 @@ class DeviceReading:
     # Measured external joint torque: the operator's J^T F_h on the master (its DOB is
     # told about it), zero on the slave. [N m]
     tau_ext_nm: Pair
-    f_ext_n: Pair  # the measured external force on the handle [N]
+    # The external force on the handle: the true one in simulation (the metrics' truth),
+    # the force sensor's reading on hardware. [N]
+    f_ext_n: Pair
     # What the simulated operator intends (NaN where nobody knows, e.g. a real hand). [m]
     x_target_m: Pair
     q_target_rad: Pair  # the same in joint space [rad]
@@ -54,6 +62,8 @@ class DeviceReading:
     jacobian: tuple = NAN_JACOBIAN
     # How deep the handle is in the environment (simulated slave; NaN if unknown). [m]
     contact_depth_m: float = math.nan
+    # The handle force sensor's reading, its noise included; NaN: f_ext_n is the reading. [N]
+    f_sensor_n: Pair = NAN_PAIR
 
 
 class Device(Protocol):
@@ -105,6 +115,50 @@ class Disturbance(NamedTuple):
 NO_DISTURBANCE = Disturbance(ZERO, ZERO, 0.0)
 
 
+@cython.dataclasses.dataclass
+class SensorParams:
+    """How a simulated device's sensors and driver see its true state (``[sensors]``)."""
+
+    step_rad: float  # encoder resolution, 2 pi / counts per revolution; 0: exact [rad]
+    velocity_gain: float  # gain of the velocity low-pass per period (velocity_gain()); 0: true
+    force_noise_std_n: float  # white noise on each axis of the handle force sensor [N]
+    compute_delay_periods: Int  # periods between a reading and its torque at the motor
+
+
+#: Ideal sensors: the true state, the torque at once.
+IDEAL_SENSORS = SensorParams(0.0, 0.0, 0.0, 0)
+
+
+@cython.ccall
+def encoder_angle(q_rad: float, step_rad: float) -> float:
+    """What an encoder of resolution ``step_rad`` reads of angle ``q_rad`` (0: exact). [rad]
+
+    The nearest count: the reading's error is within half a count, of zero mean.
+    """
+    if step_rad <= 0.0:
+        return q_rad
+    return math.floor(q_rad / step_rad + 0.5) * step_rad
+
+
+@cython.ccall
+def velocity_gain(cutoff_hz: float, dt_s: float) -> float:
+    """Per-period gain ``1 - exp(-2 pi f_c dt)`` of a first-order low-pass, exact (0: none)."""
+    if cutoff_hz <= 0.0:
+        return 0.0
+    return 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * dt_s)
+
+
+@cython.ccall
+def differentiated(
+    v_prev: float, q_rad: float, q_prev_rad: float, dt_s: float, gain: float
+) -> float:
+    """One period of the filtered difference: ``v + gain * ((q - q_prev) / dt - v)``. [rad/s]
+
+    A pseudo-derivative ``w s / (s + w)`` of the encoder angle (``w = 2 pi f_c``).
+    """
+    return v_prev + gain * ((q_rad - q_prev_rad) / dt_s - v_prev)
+
+
 @cython.cclass
 class SimulatedDevice:
     """A simulated robot integrated one period per :meth:`apply` (semi-implicit Euler).
@@ -114,6 +168,10 @@ class SimulatedDevice:
         dt_s: Loop period. [s]
         q0: Initial joint angles, at rest. [rad]
         disturbance: External joint torque acting on it.
+        environment: What its handle touches.
+        sensors: How its sensors see the state (ideal by default).
+        noise: Random stream of the force sensor's noise (``numpy.random.Generator``;
+            needed only with ``sensors.force_noise_std_n`` > 0).
     """
 
     robot: Robot
@@ -129,6 +187,18 @@ class SimulatedDevice:
     dq1: float
     f0: float  # external handle force held over the period [N]
     f1: float
+    sensors: SensorParams
+    ideal: bool  # ideal sensors: the reading is the true state
+    mq0: float  # the sensors' joint angles and velocities, sampled after each period
+    mq1: float
+    mv0: float
+    mv1: float
+    fn0: float  # the force sensor's noise of this period [N]
+    fn1: float
+    rng: Any  # numpy Generator of the force noise (None without noise)
+    noise: list  # drawn standard normals, used two per period
+    noise_at: Int
+    torques: list  # torques computed and not yet at the motor (compute delay) [N m]
 
     def __init__(
         self,
@@ -137,6 +207,8 @@ class SimulatedDevice:
         q0: Pair,
         disturbance: Disturbance = NO_DISTURBANCE,
         environment: EnvironmentParams = FREE_SPACE,
+        sensors: SensorParams = IDEAL_SENSORS,
+        noise: Any = None,
     ) -> None:
         self.robot = robot
         self.dt_s = dt_s
@@ -151,13 +223,59 @@ class SimulatedDevice:
         self.dq1 = 0.0
         self.f0 = 0.0
         self.f1 = 0.0
+        self.sensors = sensors
+        self.ideal = (
+            sensors.step_rad <= 0.0
+            and sensors.velocity_gain <= 0.0
+            and sensors.force_noise_std_n <= 0.0
+        )
+        if sensors.force_noise_std_n > 0.0 and noise is None:
+            raise ValueError("a force sensor with noise needs a random stream")
+        self.rng = noise
+        self.noise = []
+        self.noise_at = 0
+        self.torques = [ZERO] * sensors.compute_delay_periods
+        self.mq0 = encoder_angle(self.q0, sensors.step_rad)
+        self.mq1 = encoder_angle(self.q1, sensors.step_rad)
+        self.mv0 = 0.0
+        self.mv1 = 0.0
+        self.fn0 = 0.0
+        self.fn1 = 0.0
+        self._sample()
+
+    @cython.ccall
+    def _sample(self) -> None:
+        """The sensors after a period: encoder angles, filtered velocity, force noise."""
+        sp: SensorParams = self.sensors
+        if self.ideal:
+            return
+        m0: float = encoder_angle(self.q0, sp.step_rad)
+        m1: float = encoder_angle(self.q1, sp.step_rad)
+        if sp.velocity_gain > 0.0:
+            self.mv0 = differentiated(self.mv0, m0, self.mq0, self.dt_s, sp.velocity_gain)
+            self.mv1 = differentiated(self.mv1, m1, self.mq1, self.dt_s, sp.velocity_gain)
+        else:
+            self.mv0 = self.dq0
+            self.mv1 = self.dq1
+        self.mq0 = m0
+        self.mq1 = m1
+        if sp.force_noise_std_n > 0.0:
+            if self.noise_at + 2 > len(self.noise):
+                self.noise = self.rng.standard_normal(4096).tolist()
+                self.noise_at = 0
+            self.fn0 = sp.force_noise_std_n * self.noise[self.noise_at]
+            self.fn1 = sp.force_noise_std_n * self.noise[self.noise_at + 1]
+            self.noise_at += 2
 
     @cython.ccall
     def read(self) -> DeviceReading:
         """Joint state, handle and the environment's force on it now (held over the period).
 
         The contact force is what a handle force sensor would measure; the plant applies it
-        over the period that follows (explicit in the contact state, like the inputs).
+        over the period that follows (explicit in the contact state, like the inputs). With
+        non-ideal sensors the joint state, handle and Jacobian are the sensors' (the
+        encoder angles and the filtered velocity), ``f_sensor_n`` the force sensor's
+        reading with its noise; the contact and ``f_ext_n`` stay the true ones.
         """
         x0: float
         x1: float
@@ -170,9 +288,24 @@ class SimulatedDevice:
             v0: float = j11 * self.dq0 + j12 * self.dq1
             v1: float = j21 * self.dq0 + j22 * self.dq1
             self.f0, self.f1, self.depth = contact(self.environment, x0, x1, v0, v1)
+        if self.ideal:
+            return DeviceReading(
+                (self.q0, self.q1),
+                (self.dq0, self.dq1),
+                (x0, x1),
+                ZERO,
+                (self.f0, self.f1),
+                NAN_PAIR,
+                NAN_PAIR,
+                (j11, j12, j21, j22),
+                self.depth,
+                (self.f0, self.f1),
+            )
+        if self.sensors.step_rad > 0.0:
+            x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.mq0, self.mq1)
         return DeviceReading(
-            (self.q0, self.q1),
-            (self.dq0, self.dq1),
+            (self.mq0, self.mq1),
+            (self.mv0, self.mv1),
             (x0, x1),
             ZERO,
             (self.f0, self.f1),
@@ -180,15 +313,22 @@ class SimulatedDevice:
             NAN_PAIR,
             (j11, j12, j21, j22),
             self.depth,
+            (self.f0 + self.fn0, self.f1 + self.fn1),
         )
 
     @cython.ccall
     def apply(self, tau_nm: Pair) -> None:
         """Integrate one period with ``tau_nm`` and the disturbance held.
 
+        With a computation delay of ``d`` periods the motor gets the torque computed ``d``
+        periods earlier (zero torque before the first).
+
         Raises:
             ModelError: The linkage reached a singularity.
         """
+        if self.sensors.compute_delay_periods > 0:
+            self.torques.append(tau_nm)
+            tau_nm = self.torques.pop(0)
         t0: float = tau_nm[0]
         t1: float = tau_nm[1]
         if self.disturbed:
@@ -198,6 +338,7 @@ class SimulatedDevice:
             self.q0, self.q1, self.dq0, self.dq1, t0, t1, self.f0, self.f1, self.dt_s
         )
         self.k += 1
+        self._sample()
 
     def close(self) -> None:
         """A simulated robot holds nothing to release."""
@@ -215,6 +356,8 @@ class SimulatedMaster(SimulatedDevice):
         dx_ref: Reference handle velocities. [m/s]
         q_ref: The reference in joint space. [rad]
         disturbance: External joint torque acting on the master.
+        sensors: How its sensors see the state (ideal by default).
+        noise: Random stream of the hand force sensor's noise.
     """
 
     hand: HandParams
@@ -232,9 +375,11 @@ class SimulatedMaster(SimulatedDevice):
         dx_ref: Any,
         q_ref: Any,
         disturbance: Disturbance = NO_DISTURBANCE,
+        sensors: SensorParams = IDEAL_SENSORS,
+        noise: Any = None,
     ) -> None:
         q_ref = [tuple(r) for r in np.asarray(q_ref, dtype=float).tolist()]
-        super().__init__(robot, dt_s, q_ref[0], disturbance)
+        super().__init__(robot, dt_s, q_ref[0], disturbance, FREE_SPACE, sensors, noise)
         self.hand = hand
         self.x_ref = [tuple(r) for r in np.asarray(x_ref, dtype=float).tolist()]
         self.dx_ref = [tuple(r) for r in np.asarray(dx_ref, dtype=float).tolist()]
@@ -243,7 +388,12 @@ class SimulatedMaster(SimulatedDevice):
 
     @cython.ccall
     def read(self) -> DeviceReading:
-        """Joints, handle, and the hand force the handle's sensor measures now."""
+        """Joints, handle, and the hand force the handle's sensor measures now.
+
+        The hand acts on the true handle; with non-ideal sensors the reading's joints,
+        handle and Jacobian are the sensors', and ``tau_ext_nm`` is the force sensor's
+        reading (with its noise) through the measured Jacobian.
+        """
         x0: float
         x1: float
         j11: float
@@ -260,16 +410,34 @@ class SimulatedMaster(SimulatedDevice):
         )
         self.f0 = fh0
         self.f1 = fh1
+        if self.ideal:
+            return DeviceReading(
+                (self.q0, self.q1),
+                (self.dq0, self.dq1),
+                (x0, x1),
+                (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1),
+                (fh0, fh1),
+                x_ref,
+                self.q_ref[kr],
+                (j11, j12, j21, j22),
+                math.nan,
+                (fh0, fh1),
+            )
+        if self.sensors.step_rad > 0.0:
+            x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.mq0, self.mq1)
+        fs0: float = fh0 + self.fn0
+        fs1: float = fh1 + self.fn1
         return DeviceReading(
-            (self.q0, self.q1),
-            (self.dq0, self.dq1),
+            (self.mq0, self.mq1),
+            (self.mv0, self.mv1),
             (x0, x1),
-            (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1),
+            (j11 * fs0 + j21 * fs1, j12 * fs0 + j22 * fs1),
             (fh0, fh1),
             x_ref,
             self.q_ref[kr],
             (j11, j12, j21, j22),
             math.nan,
+            (fs0, fs1),
         )
 
 

@@ -23,8 +23,10 @@ from common.model.devices import (
     FREE_SPACE,
     Device,
     Disturbance,
+    SensorParams,
     SimulatedDevice,
     SimulatedMaster,
+    velocity_gain,
 )
 from common.model.environment import FREE, SURFACE, EnvironmentParams
 from common.model.robots import Robot, make_robot
@@ -33,6 +35,9 @@ from common.station.master import MasterParams
 from common.station.playout import PlayoutParams
 from common.station.slave import SlaveParams
 from common.units import NS_PER_S
+
+# spawn_key of the force sensors' noise streams (apart from the channel's).
+SENSOR_STREAM = 0x5E45
 
 
 def device_robot(config: Config, device: str) -> Robot:
@@ -124,7 +129,13 @@ def master_params(config: Config, delay_bound_s: tuple[float, float]) -> MasterP
     J_nom, b_nom = nominal_model(config)
     return MasterParams(
         controller=controller_from_config(config, delay_bound_s, J_nom, b_nom),
-        dob=dob_params(J_nom, b_nom, config.dob.cutoff_rad_s, config.run.dt_s),
+        dob=dob_params(
+            J_nom,
+            b_nom,
+            config.dob.cutoff_rad_s,
+            config.run.dt_s,
+            config.sensors.compute_delay_periods,
+        ),  # fmt: skip
         torque_limit_nm=config.master.torque_limit_nm,
         playout=playout_params(config),
     )
@@ -157,7 +168,13 @@ def slave_params(config: Config) -> SlaveParams:
     J_nom, b_nom = nominal_model(config)
     s = config.safety
     return SlaveParams(
-        dob=dob_params(J_nom, b_nom, config.dob.cutoff_rad_s, config.run.dt_s),
+        dob=dob_params(
+            J_nom,
+            b_nom,
+            config.dob.cutoff_rad_s,
+            config.run.dt_s,
+            config.sensors.compute_delay_periods,
+        ),  # fmt: skip
         hold_gains=pd_gains(J_nom, s.hold_omega_n_rad_s, 1.0),
         torque_limit_nm=config.slave.torque_limit_nm,
         watchdog_ns=round(s.watchdog_s * 1e9),
@@ -256,6 +273,28 @@ def period_ns(config: Config) -> int:
     return round(config.run.dt_s * NS_PER_S)
 
 
+def sensor_params(config: Config) -> SensorParams:
+    """The simulated devices' sensors (``[sensors]``)."""
+    sc = config.sensors
+    return SensorParams(
+        sc.step_rad,
+        velocity_gain(sc.velocity_cutoff_hz, config.run.dt_s),
+        sc.force_noise_std_n,
+        sc.compute_delay_periods,
+    )
+
+
+def sensor_noise(config: Config, device: str) -> np.random.Generator | None:
+    """The random stream of a device's force-sensor noise (None without noise).
+
+    Its own stream of ``run.seed`` per device: the channel's draws do not change with it.
+    """
+    if config.sensors.force_noise_std_n <= 0.0:
+        return None
+    tag = (SENSOR_STREAM, 0 if device == "master" else 1)
+    return np.random.default_rng(np.random.SeedSequence(config.run.seed, spawn_key=tag))
+
+
 def simulated_master(
     config: Config, reference: Reference, robot: Robot | None = None
 ) -> SimulatedMaster:
@@ -270,6 +309,8 @@ def simulated_master(
         reference.dx_m_s,
         reference.q_rad,
         device_disturbance(config, "master"),
+        sensor_params(config),
+        sensor_noise(config, "master"),
     )
 
 
@@ -289,6 +330,8 @@ def simulated_slave(config: Config, reference: Reference) -> SimulatedDevice:
         slave_start_q(config, reference),
         device_disturbance(config, "slave"),
         environment_params(config, robot),
+        sensor_params(config),
+        sensor_noise(config, "slave"),
     )
 
 

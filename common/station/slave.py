@@ -720,7 +720,10 @@ def slave_period(
         state = _replace(state, cmd_rate=0.0)
     q, dq = reading.q_rad, reading.dq_rad_s
     seq = state.k
-    state, out = slave_step(params, state, t_ns, q, dq, reading.jacobian, reading.f_ext_n)
+    f_sensor = reading.f_sensor_n
+    if math.isnan(f_sensor[0]):  # NaN: the driver's f_ext_n is its sensor's reading
+        f_sensor = reading.f_ext_n
+    state, out = slave_step(params, state, t_ns, q, dq, reading.jacobian, f_sensor)
     stamp_ns = t_ns + late_ns
     feedback = Feedback(
         stamp_ns,

@@ -293,7 +293,11 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
     realized = {d: acc["delays"][d].stats() for d in ("m2s", "s2m")}
     network = network_delays(facts, realized)
     hold = hold_start_s(reference) if reference is not None else None
-    tracking = collector.result(finished, hold_start_s=hold, network_delay_s=network["m2s"])
+    tracking = collector.result(
+        finished, hold_start_s=hold, network_delay_s=network["m2s"],
+        resolution_rad=config.sensors.step_rad if config is not None else 0.0,
+        noisy=config.sensors.noisy if config is not None else False,
+    )  # fmt: skip
     summary = assemble(
         tracking, playout=playout, force=force, config=config, finished=finished,
         network_delay_s=network,
