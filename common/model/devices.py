@@ -288,33 +288,19 @@ class SimulatedDevice:
             v0: float = j11 * self.dq0 + j12 * self.dq1
             v1: float = j21 * self.dq0 + j22 * self.dq1
             self.f0, self.f1, self.depth = contact(self.environment, x0, x1, v0, v1)
-        if self.ideal:
-            return DeviceReading(
-                (self.q0, self.q1),
-                (self.dq0, self.dq1),
-                (x0, x1),
-                ZERO,
-                (self.f0, self.f1),
-                NAN_PAIR,
-                NAN_PAIR,
-                (j11, j12, j21, j22),
-                self.depth,
-                (self.f0, self.f1),
-            )
-        if self.sensors.step_rad > 0.0:
-            x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.mq0, self.mq1)
+        q = (self.q0, self.q1)
+        dq = (self.dq0, self.dq1)
+        f_sensor = (self.f0, self.f1)
+        if not self.ideal:
+            if self.sensors.step_rad > 0.0:
+                x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.mq0, self.mq1)
+            q = (self.mq0, self.mq1)
+            dq = (self.mv0, self.mv1)
+            f_sensor = (self.f0 + self.fn0, self.f1 + self.fn1)
         return DeviceReading(
-            (self.mq0, self.mq1),
-            (self.mv0, self.mv1),
-            (x0, x1),
-            ZERO,
-            (self.f0, self.f1),
-            NAN_PAIR,
-            NAN_PAIR,
-            (j11, j12, j21, j22),
-            self.depth,
-            (self.f0 + self.fn0, self.f1 + self.fn1),
-        )
+            q, dq, (x0, x1), ZERO, (self.f0, self.f1), NAN_PAIR, NAN_PAIR,
+            (j11, j12, j21, j22), self.depth, f_sensor,
+        )  # fmt: skip
 
     @cython.ccall
     def apply(self, tau_nm: Pair) -> None:
@@ -410,35 +396,21 @@ class SimulatedMaster(SimulatedDevice):
         )
         self.f0 = fh0
         self.f1 = fh1
-        if self.ideal:
-            return DeviceReading(
-                (self.q0, self.q1),
-                (self.dq0, self.dq1),
-                (x0, x1),
-                (j11 * fh0 + j21 * fh1, j12 * fh0 + j22 * fh1),
-                (fh0, fh1),
-                x_ref,
-                self.q_ref[kr],
-                (j11, j12, j21, j22),
-                math.nan,
-                (fh0, fh1),
-            )
-        if self.sensors.step_rad > 0.0:
-            x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.mq0, self.mq1)
-        fs0: float = fh0 + self.fn0
-        fs1: float = fh1 + self.fn1
+        q = (self.q0, self.q1)
+        dq = (self.dq0, self.dq1)
+        fs0: float = fh0
+        fs1: float = fh1
+        if not self.ideal:
+            if self.sensors.step_rad > 0.0:
+                x0, x1, j11, j12, j21, j22 = self.robot.handle_floats(self.mq0, self.mq1)
+            q = (self.mq0, self.mq1)
+            dq = (self.mv0, self.mv1)
+            fs0 += self.fn0
+            fs1 += self.fn1
         return DeviceReading(
-            (self.mq0, self.mq1),
-            (self.mv0, self.mv1),
-            (x0, x1),
-            (j11 * fs0 + j21 * fs1, j12 * fs0 + j22 * fs1),
-            (fh0, fh1),
-            x_ref,
-            self.q_ref[kr],
-            (j11, j12, j21, j22),
-            math.nan,
-            (fs0, fs1),
-        )
+            q, dq, (x0, x1), (j11 * fs0 + j21 * fs1, j12 * fs0 + j22 * fs1), (fh0, fh1), x_ref,
+            self.q_ref[kr], (j11, j12, j21, j22), math.nan, (fs0, fs1),
+        )  # fmt: skip
 
 
 # The slave is a simulated robot in its environment.

@@ -14,7 +14,7 @@ import numpy as np
 
 from common.config import Config, apply_set
 from common.control.controllers import Controller, make_controller, pd_gains
-from common.control.dob import dob_params
+from common.control.dob import DobParams, dob_params
 from common.control.methods import method as method_record
 from common.control.operator import HandParams
 from common.control.reference import Press, Reference, make_reference
@@ -124,18 +124,20 @@ def controller_from_config(
     )
 
 
+def station_dob(config: Config, J_nom: Pair, b_nom: Pair) -> DobParams:
+    """A station's DOB constants on the nominal model (``[dob]``, the computation delay)."""
+    return dob_params(
+        J_nom, b_nom, config.dob.cutoff_rad_s, config.run.dt_s,
+        config.sensors.compute_delay_periods,
+    )  # fmt: skip
+
+
 def master_params(config: Config, delay_bound_s: tuple[float, float]) -> MasterParams:
     """Constants of the master station."""
     J_nom, b_nom = nominal_model(config)
     return MasterParams(
         controller=controller_from_config(config, delay_bound_s, J_nom, b_nom),
-        dob=dob_params(
-            J_nom,
-            b_nom,
-            config.dob.cutoff_rad_s,
-            config.run.dt_s,
-            config.sensors.compute_delay_periods,
-        ),  # fmt: skip
+        dob=station_dob(config, J_nom, b_nom),
         torque_limit_nm=config.master.torque_limit_nm,
         playout=playout_params(config),
     )
@@ -168,13 +170,7 @@ def slave_params(config: Config) -> SlaveParams:
     J_nom, b_nom = nominal_model(config)
     s = config.safety
     return SlaveParams(
-        dob=dob_params(
-            J_nom,
-            b_nom,
-            config.dob.cutoff_rad_s,
-            config.run.dt_s,
-            config.sensors.compute_delay_periods,
-        ),  # fmt: skip
+        dob=station_dob(config, J_nom, b_nom),
         hold_gains=pd_gains(J_nom, s.hold_omega_n_rad_s, 1.0),
         torque_limit_nm=config.slave.torque_limit_nm,
         watchdog_ns=round(s.watchdog_s * 1e9),
