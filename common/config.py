@@ -124,6 +124,11 @@ class SensorsConfig:
     # Encoder counts per joint revolution; the angles are quantized to 2 pi / cpr. 0: exact
     # angles. [1/rev]
     encoder_cpr: int = 0
+    # The SCARA's joint encoders when they differ (0: encoder_cpr). A SCARA's joints are
+    # driven through gearheads with the encoder on the motor, so its joint resolution is the
+    # motor encoder's counts times the gear ratio, far finer than a direct-drive
+    # pantograph's. [1/rev]
+    scara_encoder_cpr: int = 0
     # Velocity by differentiating the (quantized) angle, low-passed at this cut-off
     # (first order, exact discretization); 0: the true velocity. [Hz]
     velocity_cutoff_hz: float = 0.0
@@ -135,10 +140,14 @@ class SensorsConfig:
     compute_delay_periods: int = 0
 
     def __post_init__(self) -> None:
-        if self.encoder_cpr < 0:
-            raise UserError(f"sensors.encoder_cpr must be >= 0 (0: exact), got {self.encoder_cpr}")
-        if 0 < self.encoder_cpr < 16:
-            raise UserError(f"sensors.encoder_cpr must be 0 or >= 16, got {self.encoder_cpr}")
+        for name, cpr in (
+            ("encoder_cpr", self.encoder_cpr),
+            ("scara_encoder_cpr", self.scara_encoder_cpr),
+        ):
+            if cpr < 0:
+                raise UserError(f"sensors.{name} must be >= 0 (0: exact), got {cpr}")
+            if 0 < cpr < 16:
+                raise UserError(f"sensors.{name} must be 0 or >= 16, got {cpr}")
         _finite("sensors.velocity_cutoff_hz", self.velocity_cutoff_hz, nonneg=True)
         _finite("sensors.force_noise_std_n", self.force_noise_std_n, nonneg=True)
         if not 0 <= self.compute_delay_periods <= 100:
@@ -152,10 +161,12 @@ class SensorsConfig:
         """Whether the sensors add noise-like errors (quantization, force noise)."""
         return self.encoder_cpr > 0 or self.force_noise_std_n > 0.0
 
-    @property
-    def step_rad(self) -> float:
-        """The encoders' resolution, 2 pi / encoder_cpr (0: exact angles). [rad]"""
-        return 2.0 * math.pi / self.encoder_cpr if self.encoder_cpr > 0 else 0.0
+    def step_rad(self, robot: str) -> float:
+        """The encoders' resolution on ``robot``, 2 pi / counts (0: exact angles). [rad]"""
+        cpr = self.encoder_cpr
+        if robot == "scara" and self.scara_encoder_cpr > 0:
+            cpr = self.scara_encoder_cpr
+        return 2.0 * math.pi / cpr if cpr > 0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -224,10 +235,17 @@ class PdConfig:
     omega_n_rad_s: float = 15.0
     # Damping ratio. [-]
     zeta: float = 1.0
+    # The predictors' slave (smo, smo-dc, smith, smo-k0, cdob) follows the state its command
+    # was predicted for with a PD of this natural frequency, zeta 1, beside the command's
+    # torque: what the playout's skipped, repeated and late commands leave of the torque's
+    # impulse does not accumulate into a drift the prediction never sees (docs/method.md,
+    # "The slave follows the prediction"). 0: the paper's slave, torque and DOB only. [rad/s]
+    follow_omega_n_rad_s: float = 10.0
 
     def __post_init__(self) -> None:
         _finite("pd.omega_n_rad_s", self.omega_n_rad_s, positive=True)
         _finite("pd.zeta", self.zeta, positive=True)
+        _finite("pd.follow_omega_n_rad_s", self.follow_omega_n_rad_s, nonneg=True)
 
 
 @dataclass(frozen=True)

@@ -168,7 +168,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
         gap_threshold_ns=round(result.config.receiver.reanchor_gap_s * 1e9),
         hold_start_s=hold_start_s(result.reference),
         network_delay_s=network["m2s"],
-        resolution_rad=result.config.sensors.step_rad,
+        resolution_rad=result.config.sensors.step_rad(result.config.run.robot),
         noisy=result.config.sensors.noisy,
     )
     cfg = result.config

@@ -41,6 +41,12 @@ def test_realistic_condition_values_and_name():
     assert s.compute_delay_periods >= 1
     assert s.force_noise_std_n > 0
     assert load_config(None).run.condition == "ideal"
+    # the geared SCARA's joints read finer than the direct-drive pantograph's
+    assert s.step_rad("pantograph") == pytest.approx(STEP)
+    assert s.step_rad("scara") < s.step_rad("pantograph") / 10
+    assert sensor_params(load_config(None, condition="realistic", robot="scara")).step_rad == (
+        s.step_rad("scara")
+    )
     mismatch = load_config(None, condition="mismatch")
     assert abs(mismatch.slave.inertia_scale - mismatch.nominal.inertia_scale) >= 0.1
 
@@ -72,6 +78,7 @@ def test_condition_file_is_named_by_its_stem(tmp_path):
         (["--set", "sensors.velocity_cutoff_hz=600"], "below half the loop rate"),
         (["--set", "sensors.compute_delay_periods=-1"], "compute_delay_periods"),
         (["--set", "sensors.encoder_cpr=many"], "bad value for sensors.encoder_cpr"),
+        (["--set", "sensors.scara_encoder_cpr=8"], "sensors.scara_encoder_cpr must be 0 or >= 16"),
     ],
 )
 def test_bad_condition_input_is_one_line(argv, message, capsys):
@@ -178,3 +185,36 @@ def test_stations_take_a_condition(station):
     config = config_of(args)
     assert config.run.condition == "realistic"
     assert config.sensors.encoder_cpr == 10752
+
+
+def _realistic(method: str, *sets: str) -> dict:
+    from common.sim import run  # noqa: PLC0415
+    from common.summary import summarize  # noqa: PLC0415
+    from plumbing.files import load_profiles  # noqa: PLC0415
+
+    config = load_config(None, list(sets), condition="realistic", method=method)
+    m2s, s2m = load_profiles("gaussian:0.5,0.025")
+    return summarize(run(config, m2s, s2m))
+
+
+@pytest.mark.parametrize("method", ["smo", "cdob", "smo-fr"])
+def test_the_predictors_stay_on_the_prediction_under_realistic_sensors(method):
+    """The paper's case under quantized encoders, filtered velocities and a period of
+    latency: every predictor stable, settled and within a count or so of the delayed master
+    (smo and cdob through the slave's follower PD, smo-fr with the observers tuned to the
+    sensors), not merely inside a bound."""
+    s = _realistic(method)
+    assert s["condition"] == "realistic"
+    assert s["stable"]
+    assert s["settled"]
+    assert s["delay_aligned_rms_rad"] < 1e-3
+    assert s["delay_aligned_max_rad"] < 4 * STEP
+
+
+def test_the_papers_torque_only_slave_drifts_under_realistic_sensors():
+    """Without the follower (smo-paper) the commands the playout skips and repeats leave
+    the slave's velocity to random-walk against the model: tens of mrad off, not settled.
+    What the follower is for; with it the same run stays within a count (above)."""
+    s = _realistic("smo-paper")
+    assert s["delay_aligned_rms_rad"] > 5e-3
+    assert not s["settled"]

@@ -115,15 +115,21 @@ def test_in_order_stalls_widen_the_statistics_window():
     """N(0.8, 0.2) in order: a stall every 2 s or so. A 2 s transit window holds one stall
     at a time and moved the target up and down with each; the time-stretched torque stream
     left smo-dc hunting in the final hold (9.6 mrad off at the end, unstable). After the
-    first head-of-line burst the window spans receiver.in_order_window_s (4 s)."""
+    first head-of-line burst the window spans receiver.in_order_window_s (4 s). Measured
+    on the paper's slave (no follower PD), which shows the stretched torque stream; the
+    follower on the prediction also holds the narrow window's case."""
     delay = "gaussian:0.8,0.2;ordering=fifo"
-    _, narrow = _sim("smo-dc", delay, sets=["receiver.in_order_window_s=2"])
-    _, wide = _sim("smo-dc", delay)
+    paper = ["pd.follow_omega_n_rad_s=0"]
+    _, narrow = _sim("smo-dc", delay, sets=["receiver.in_order_window_s=2", *paper])
+    _, wide = _sim("smo-dc", delay, sets=paper)
     assert not narrow["stable"]
     assert narrow["final_error_rad"] > 5e-3
     assert wide["stable"]
     assert wide["final_error_rad"] < 1e-3
     assert wide["playout"]["m2s"]["stretch_s"] < narrow["playout"]["m2s"]["stretch_s"]
+    _, followed = _sim("smo-dc", delay, sets=["receiver.in_order_window_s=2"])
+    assert followed["stable"]
+    assert followed["final_error_rad"] < 1e-3
 
 
 def test_outage_scenario_stops_and_recovers():

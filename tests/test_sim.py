@@ -61,13 +61,21 @@ def test_cdob_reported(paper_runs):
 
 
 def test_drift_correction_removes_mismatch_offset_and_friction_bias():
-    """The README's model-mismatch figures: smo-dc ends within 0.5 mrad of the held master
-    (Coulomb friction leaves a dither of a few 0.1 mrad), smo farther."""
-    dc = _summary("smo-dc", MISMATCH)
-    smo = _summary("smo", MISMATCH)
-    assert dc["final_error_rad"] < 0.5e-3
-    assert dc["delay_aligned_rms_rad"] < 10e-3
-    assert smo["final_error_rad"] > dc["final_error_rad"]
+    """The README's model-mismatch figures. On the paper's torque-only slave smo-dc's drift
+    correction ends within 0.5 mrad of the held master (Coulomb friction leaves a dither of
+    a few 0.1 mrad) and smo farther; the slave's follower PD on the prediction (the default)
+    removes the offset for both, without the dither."""
+    paper = ["pd.follow_omega_n_rad_s=0"]
+    dc_paper = _summary("smo-dc", MISMATCH + paper)
+    smo_paper = _summary("smo", MISMATCH + paper)
+    assert dc_paper["final_error_rad"] < 0.5e-3
+    assert dc_paper["delay_aligned_rms_rad"] < 10e-3
+    assert smo_paper["final_error_rad"] > dc_paper["final_error_rad"]
+    for method, on_paper in (("smo-dc", dc_paper), ("smo", smo_paper)):
+        followed = _summary(method, MISMATCH)
+        assert followed["stable"]
+        assert followed["final_error_rad"] < 1e-6
+        assert followed["delay_aligned_rms_rad"] < on_paper["delay_aligned_rms_rad"]
 
 
 def test_paper_case_playout_waits_about_three_sigma_and_cdob_is_fair(paper_runs):

@@ -217,6 +217,7 @@ class Controller:
     cdob_zoh: tuple
     contact_gains: Any  # pf, wave, tdpa: the slave's position PD (Gains)
     local_gains: Any  # smo-fr: the slave's PD on the prediction (Gains)
+    follow_gains: Any  # the other predictors: the slave's PD on the prediction (Gains)
     wave_b: Pair  # wave impedance per joint [N m s/rad]
     wave_pole: float  # exp(-2 pi f Ts) of the master's wave low-pass [-]
     wave_matched: bool  # wave: impedance matching at the master's port
@@ -239,6 +240,7 @@ class Controller:
         cdob_cutoff_rad_s: float = 100.0,
         contact_gains: Gains | None = None,
         local_gains: Gains | None = None,
+        follow_gains: Gains | None = None,
         wave_b: Pair = ZERO,
         wave_pole: float = 0.0,
         wave_matched: bool = True,
@@ -261,6 +263,7 @@ class Controller:
         self.cdob_zoh = tuple(zoh_coefficients(J_nom[i], b_nom[i], dt_s) for i in (0, 1))
         self.contact_gains = contact_gains if contact_gains is not None else gains
         self.local_gains = local_gains if local_gains is not None else gains
+        self.follow_gains = follow_gains if follow_gains is not None else Gains(ZERO, ZERO)
         self.wave_b = wave_b
         self.wave_pole = wave_pole
         self.wave_matched = wave_matched
@@ -291,6 +294,8 @@ class Controller:
             d |= {"slave_kp": list(self.contact_gains.kp), "slave_kd": list(self.contact_gains.kd)}
         if self.method == "wave":
             d["wave_b"] = list(self.wave_b)
+        if any(self.follow_gains.kp) or any(self.follow_gains.kd):
+            d |= {"follow_kp": list(self.follow_gains.kp), "follow_kd": list(self.follow_gains.kd)}
         return d
 
     def init(self, q0: Pair) -> ControllerState:
@@ -325,21 +330,31 @@ class Controller:
         """smo-dc: the prediction plus the measured mismatch, carried forward ``age_s``.
 
         The mismatch ``(x_d - x_e[k_cmd])`` between the slave and the prediction made for
-        the command it applied evolves freely on the nominal model (both receive the same
-        torques from then on): ``dw = w0 e^{-a t}``, ``dp = p0 + w0 (1 - e^{-a t}) / a``
-        with ``a = b/J``, over the ``age_s`` from command ``k_cmd`` to this one.
+        the command it applied evolves on the nominal model (both receive the same torques
+        from then on) under the slave's follower PD (``follow_gains``, which pulls it to
+        zero): ``J e'' + (b + K_d) e' + K_p e = 0`` over the ``age_s`` from command
+        ``k_cmd`` to this one. Without the follower it evolves freely:
+        ``dw = w0 e^{-a t}``, ``dp = p0 + w0 (1 - e^{-a t}) / a`` with ``a = b/J``.
         """
         p_out = [0.0, 0.0]
         w_out = [0.0, 0.0]
+        fg = self.follow_gains
         for i in (0, 1):
-            a: float = self.b_nom[i] / self.J_nom[i]
             dp: float = p_d[i] - h[i]
             dw: float = w_d[i] - h[2 + i]
-            at: float = a * age_s
-            decay: float = math.exp(-at)
-            reach: float = (1.0 - decay) / a if at > 1e-9 else age_s
-            p_out[i] = s.p_e[i] + dp + dw * reach
-            w_out[i] = s.w_e[i] + dw * decay
+            if fg.kp[i] == 0.0 and fg.kd[i] == 0.0:
+                a: float = self.b_nom[i] / self.J_nom[i]
+                at: float = a * age_s
+                decay: float = math.exp(-at)
+                reach: float = (1.0 - decay) / a if at > 1e-9 else age_s
+                p_out[i] = s.p_e[i] + dp + dw * reach
+                w_out[i] = s.w_e[i] + dw * decay
+                continue
+            m = _damped_transition(
+                fg.kp[i] / self.J_nom[i], (self.b_nom[i] + fg.kd[i]) / self.J_nom[i], age_s
+            )
+            p_out[i] = s.p_e[i] + m[0] * dp + m[1] * dw
+            w_out[i] = s.w_e[i] + m[2] * dp + m[3] * dw
         return (p_out[0], p_out[1]), (w_out[0], w_out[1])
 
     @cython.ccall
@@ -409,7 +424,8 @@ class Controller:
         # the estimate the law used is where the slave is meant to be when this command
         # applies: the slave returns there after a gap
         flags = FLAG_SLAVE_DOB | FLAG_STATE_REF
-        q_ref, dq_ref, kp_s, kd_s = p_est, w_est, ZERO, ZERO
+        q_ref, dq_ref = p_est, w_est
+        kp_s, kd_s = self.follow_gains
         if m == "smo-fr":
             # The operator's torque goes forward (the same nominal slave then moves as the
             # master does); the environment, estimated from the delayed feedback, acts on
@@ -630,8 +646,37 @@ class Controller:
             sent = (*sent, u)
         core = (core[0], core[1], core[2], u, core[4], core[5])
         return ControllerState(None, False, None, (core, anchor, sent), None), ControlOutput(
-            u, p_est, w_est, ZERO, ZERO, FLAG_SLAVE_DOB | FLAG_STATE_REF, ZERO, p_est, w_est
-        )
+            u, p_est, w_est, self.follow_gains.kp, self.follow_gains.kd,
+            FLAG_SLAVE_DOB | FLAG_STATE_REF, ZERO, p_est, w_est,
+        )  # fmt: skip
+
+
+@cython.ccall
+def _damped_transition(a1: float, a2: float, t_s: float) -> tuple:
+    """``exp(A t)`` of ``e'' = -a1 e - a2 e'``, ``A = [[0, 1], [-a1, -a2]]``, row-major.
+
+    With ``s = -a2/2`` and ``r^2 = s^2 - a1``: ``exp(A t) = e^{s t} (c I + n (A - s I))``,
+    ``c = cosh(r t)``, ``n = sinh(r t) / r`` (``cos`` and ``sin`` for ``r^2 < 0``; ``1`` and
+    ``t`` at ``r = 0``).
+    """
+    st: float = -0.5 * a2
+    disc: float = st * st - a1
+    c: float
+    n: float
+    r: float
+    if disc > 1e-12:
+        r = math.sqrt(disc)
+        c = math.cosh(r * t_s)
+        n = math.sinh(r * t_s) / r
+    elif disc < -1e-12:
+        r = math.sqrt(-disc)
+        c = math.cos(r * t_s)
+        n = math.sin(r * t_s) / r
+    else:
+        c = 1.0
+        n = t_s
+    e: float = math.exp(st * t_s)
+    return (e * (c - n * st), e * n, -e * n * a1, e * (c - n * (a2 + st)))
 
 
 @cython.ccall
@@ -677,6 +722,7 @@ def make_controller(
     cdob_cutoff_rad_s: float = 100.0,
     contact_omega_n_rad_s: float = 100.0,
     local_omega_n_rad_s: float = 30.0,
+    follow_omega_n_rad_s: float = 0.0,
     wave_impedance_scale: float = 3.0,
     wave_filter_hz: float = 5.0,
     wave_matched: bool = True,
@@ -704,6 +750,8 @@ def make_controller(
         cdob_cutoff_rad_s: CDOB low-pass cut-off. [rad/s]
         contact_omega_n_rad_s: the slave's position PD of pf, wave and tdpa. [rad/s]
         local_omega_n_rad_s: smo-fr's slave PD on the prediction. [rad/s]
+        follow_omega_n_rad_s: the other predictors' slave PD on the prediction (0: none,
+            the paper's slave). [rad/s]
         wave_impedance_scale: wave impedance over that PD's damping. [-]
         wave_filter_hz: cut-off of the low-pass on the received waves. [Hz]
         wave_matched: impedance matching at the master's wave port.
@@ -753,6 +801,7 @@ def make_controller(
         cdob_cutoff_rad_s=cdob_cutoff_rad_s,
         contact_gains=contact,
         local_gains=pd_gains(J_nom, local_omega_n_rad_s, 1.0),
+        follow_gains=pd_gains(J_nom, follow_omega_n_rad_s, 1.0),
         wave_b=(wave_impedance_scale * contact.kd[0], wave_impedance_scale * contact.kd[1]),
         wave_pole=math.exp(-2.0 * math.pi * wave_filter_hz * dt_s),
         wave_matched=wave_matched,

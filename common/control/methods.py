@@ -86,6 +86,11 @@ REGISTRY: tuple[Method, ...] = (
            variant_of="smo", settings=(("smo.k_per_inertia", "0"),)),
     Method("smith", "Smith predictor: the nominal model with the echo-indexed correction",
            variant_of="smo-dc", settings=(("smo.k_per_inertia", "0"),)),
+    # The paper's slave applies the torque with its DOB and nothing else; by default the
+    # predictors' slave also follows the predicted state (pd.follow_omega_n_rad_s,
+    # docs/method.md, "The slave follows the prediction").
+    Method("smo-paper", "smo with the paper's slave: torque and DOB, no follower PD",
+           variant_of="smo", settings=(("pd.follow_omega_n_rad_s", "0"),)),
 )
 # fmt: on
 

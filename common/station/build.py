@@ -111,6 +111,7 @@ def controller_from_config(
         cdob_cutoff_rad_s=c.cdob.cutoff_rad_s,
         contact_omega_n_rad_s=c.force.slave_omega_n_rad_s,
         local_omega_n_rad_s=c.force.local_omega_n_rad_s,
+        follow_omega_n_rad_s=c.pd.follow_omega_n_rad_s,
         wave_impedance_scale=c.force.wave_impedance_scale,
         wave_filter_hz=c.force.wave_filter_hz,
         wave_matched=c.force.wave_matching,
@@ -273,7 +274,7 @@ def sensor_params(config: Config) -> SensorParams:
     """The simulated devices' sensors (``[sensors]``)."""
     sc = config.sensors
     return SensorParams(
-        sc.step_rad,
+        sc.step_rad(config.run.robot),
         velocity_gain(sc.velocity_cutoff_hz, config.run.dt_s),
         sc.force_noise_std_n,
         sc.compute_delay_periods,

@@ -295,7 +295,9 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
     hold = hold_start_s(reference) if reference is not None else None
     tracking = collector.result(
         finished, hold_start_s=hold, network_delay_s=network["m2s"],
-        resolution_rad=config.sensors.step_rad if config is not None else 0.0,
+        resolution_rad=(
+            config.sensors.step_rad(config.run.robot) if config is not None else 0.0
+        ),
         noisy=config.sensors.noisy if config is not None else False,
     )  # fmt: skip
     summary = assemble(
