@@ -13,6 +13,7 @@ from common.control.smo import sliding_variable, smo_init, smo_params, smo_step,
 from common.errors import UserError
 from common.messages import Command
 from common.model.robots import make_robot
+from common.records import ZERO
 from common.station.build import device_robot, nominal_model, slave_params
 from common.station.slave import (
     blend_commands,
@@ -393,3 +394,65 @@ def test_command_age_is_independent_of_the_clock_offset_between_hosts():
     t_late = 60 * DT_NS + 500 * DT_NS + sp.max_command_age_ns + DT_NS
     assert check_command(sp, st, late, t_late) == "too-old"
     assert check_command(sp, st, late, 60 * DT_NS + 600 * DT_NS) == ""
+
+
+def _expm(a: np.ndarray) -> np.ndarray:
+    """exp(a) by scaling and squaring of a Taylor series (no SciPy in the dependencies)."""
+    k = max(0, int(np.ceil(np.log2(max(np.abs(a).sum(), 1e-300)))) + 4)
+    x = a / 2.0**k
+    out, term = np.eye(2), np.eye(2)
+    for i in range(1, 25):
+        term = term @ x / i
+        out = out + term
+    for _ in range(k):
+        out = out @ out
+    return out
+
+
+@pytest.mark.parametrize(
+    ("a1", "a2", "t_s"),
+    [(100.0, 20.0, 0.3), (100.0, 30.0, 0.7), (100.0, 5.0, 0.4), (4.0, 0.0, 1.3), (25.0, 10.0, 0.2)],
+)
+def test_damped_transition_is_the_matrix_exponential(a1, a2, t_s):
+    """smo-dc's mismatch under the slave's follower PD: exp(A t) of e'' = -a1 e - a2 e' in
+    every regime (critically, over- and underdamped, undamped)."""
+    from common.control.controllers import _damped_transition  # noqa: PLC0415
+
+    want = _expm(np.array([[0.0, 1.0], [-a1, -a2]]) * t_s)
+    got = np.array(_damped_transition(a1, a2, t_s)).reshape(2, 2)
+    assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
+def test_damped_transition_stays_finite_at_any_age():
+    from common.control.controllers import _damped_transition  # noqa: PLC0415
+
+    got = _damped_transition(100.0, 2000.0, 5.0)  # r t far past what cosh can hold
+    assert all(math.isfinite(v) for v in got)
+    assert got[0] == pytest.approx(math.exp(-100.0 / 2000.0 * 5.0), rel=1e-3)
+
+
+def _controller(method: str):
+    return make_controller(
+        method, J_nom=(0.01, 0.01), b_nom=(0.0, 0.0), dt_s=DT, omega_n_rad_s=15.0, zeta=1.0,
+        delay_bound_s=(0.6, 0.6), follow_omega_n_rad_s=10.0,
+        model=device_robot(resolve(), "slave"),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("method", ["smo", "smo-dc", "cdob", "pd", "plike", "pf", "tdpa"])
+def test_the_follower_is_the_predictors_and_waits_for_the_first_measurement(method):
+    """Only the predictors' slave follows the predicted state (and the logs say so); before
+    the first measurement the prediction rests on the master's own start, so the follower's
+    gains are zero until then."""
+    ctrl = _controller(method)
+    follows = method in ("smo", "smo-dc", "cdob")
+    assert ("follow_kp" in ctrl.describe()) == follows
+    st = ctrl.init((0.1, 0.2))
+    st, before = ctrl.step(st, ControlInput(0, (0.1, 0.2), (0.0, 0.0), (0.1, 0.2), ZERO, -1.0))
+    if follows:
+        assert before.kp == (0.0, 0.0)
+    inp = ControlInput(1, (0.1, 0.2), (0.0, 0.0), (0.1, 0.2), ZERO, -1.0, 0, 1.0)
+    st, after = ctrl.step(st, inp)
+    if follows:
+        assert after.kp == pytest.approx((0.01 * 100.0, 0.01 * 100.0))
+        assert after.kd == pytest.approx((0.01 * 20.0, 0.01 * 20.0))

@@ -72,19 +72,27 @@ def _same_run(a: dict, b: dict) -> None:
     }
 
 
-@pytest.mark.parametrize(("variant", "base"), [("smo-k0", "smo"), ("smith", "smo-dc")])
-def test_a_variant_is_its_base_with_its_settings(variant, base):
+@pytest.mark.parametrize(
+    ("variant", "base", "key", "fixed", "other"),
+    [
+        ("smo-k0", "smo", "smo.k_per_inertia", "0", "5"),
+        ("smith", "smo-dc", "smo.k_per_inertia", "0", "5"),
+        ("smo-paper", "smo", "pd.follow_omega_n_rad_s", "0", "10"),
+    ],
+)
+def test_a_variant_is_its_base_with_its_settings(variant, base, key, fixed, other):
     """smo-k0 and smith are registry lines: smo and smo-dc with the sliding gain at zero,
-    whatever the configuration says of it; the run is named after the variant."""
+    smo-paper is smo with the paper's slave (no follower PD), whatever the configuration
+    says of it; the run is named after the variant."""
     record = method(variant)
     assert record.runs == base
     assert variant in build_parser()._option_string_actions["--method"].choices
     profiles = load_profiles("gaussian:0.5,0.025")
     sets = ["run.duration_s=8"]
-    got = summary_of(resolve(None, [*sets, "smo.k_per_inertia=5"], method=variant), *profiles)
-    want = summary_of(resolve(None, [*sets, "smo.k_per_inertia=0"], method=base), *profiles)
+    got = summary_of(resolve(None, [*sets, f"{key}={other}"], method=variant), *profiles)
+    want = summary_of(resolve(None, [*sets, f"{key}={fixed}"], method=base), *profiles)
     assert got["method"] == variant
     _same_run(got, want)
-    # and the sliding gain changes the base's run (the variant is not its base by accident)
+    # and the setting changes the base's run (the variant is not its base by accident)
     other = summary_of(resolve(None, sets, method=base), *profiles)
     assert other["delay_aligned_rms_rad"] != got["delay_aligned_rms_rad"]

@@ -4,8 +4,11 @@ Every method splits into a master part (this module's ``step``) and a generic sl
 the command describes, ``tau_s = tau + kp (q_ref - q) + kd (dq_ref - dq)`` (plus the slave
 DOB when the command's DOB flag is set), so the slave station is method-agnostic. The
 predictors (smo, smo-dc, cdob) send the slave state their law assumed for the command as
-``q_ref, dq_ref`` with zero gains (``COMMAND_FLAG_STATE_REF``): unused while commands play,
-it is where the slave returns to when it re-engages after a gap (``docs/playout.md``).
+``q_ref, dq_ref`` (``COMMAND_FLAG_STATE_REF``) with the follower's gains
+(``pd.follow_omega_n_rad_s``, zero before the first measurement): the slave follows the
+prediction beside the torque, so the commands the playout skips or repeats do not leave it
+to drift, and it is where the slave returns to when it re-engages after a gap
+(``docs/method.md``, "The slave follows the prediction"; ``docs/playout.md``).
 
 Methods (same DOBs and the same PD gains wherever the methods share them):
 
@@ -82,6 +85,10 @@ from common.messages import (
     FEEDBACK_FLAG_WATCHDOG_HOLD,
 )
 from common.records import ZERO, Int, Pair
+
+#: The methods whose slave follows the predicted state they send (pd.follow_omega_n_rad_s);
+#: smo-fr has its own local PD (force.local_omega_n_rad_s).
+FOLLOWING_METHODS = ("smo", "smo-dc", "cdob")
 
 # Feedback of a slave not applying its commands as sent: the stop of a gap, the
 # re-engagement after it, the watchdog's hold.
@@ -425,7 +432,8 @@ class Controller:
         # applies: the slave returns there after a gap
         flags = FLAG_SLAVE_DOB | FLAG_STATE_REF
         q_ref, dq_ref = p_est, w_est
-        kp_s, kd_s = self.follow_gains
+        # the prediction is in the slave's frame only once the first measurement aligned it
+        kp_s, kd_s = self.follow_gains if state.aligned else (ZERO, ZERO)
         if m == "smo-fr":
             # The operator's torque goes forward (the same nominal slave then moves as the
             # master does); the environment, estimated from the delayed feedback, acts on
@@ -645,9 +653,10 @@ class Controller:
         if anchor is not None:
             sent = (*sent, u)
         core = (core[0], core[1], core[2], u, core[4], core[5])
+        # before the first measurement the estimate rests on the master's own start
+        fg = self.follow_gains if inp.fb_seq >= 0 else Gains(ZERO, ZERO)
         return ControllerState(None, False, None, (core, anchor, sent), None), ControlOutput(
-            u, p_est, w_est, self.follow_gains.kp, self.follow_gains.kd,
-            FLAG_SLAVE_DOB | FLAG_STATE_REF, ZERO, p_est, w_est,
+            u, p_est, w_est, fg.kp, fg.kd, FLAG_SLAVE_DOB | FLAG_STATE_REF, ZERO, p_est, w_est,
         )  # fmt: skip
 
 
@@ -655,9 +664,10 @@ class Controller:
 def _damped_transition(a1: float, a2: float, t_s: float) -> tuple:
     """``exp(A t)`` of ``e'' = -a1 e - a2 e'``, ``A = [[0, 1], [-a1, -a2]]``, row-major.
 
-    With ``s = -a2/2`` and ``r^2 = s^2 - a1``: ``exp(A t) = e^{s t} (c I + n (A - s I))``,
-    ``c = cosh(r t)``, ``n = sinh(r t) / r`` (``cos`` and ``sin`` for ``r^2 < 0``; ``1`` and
-    ``t`` at ``r = 0``).
+    With ``s = -a2/2`` and ``r^2 = s^2 - a1``: ``exp(A t) = c I + n (A - s I)`` with
+    ``c = e^{s t} cosh(r t)``, ``n = e^{s t} sinh(r t) / r`` (``cos`` and ``sin`` for
+    ``r^2 < 0``; ``e^{s t}`` and ``t e^{s t}`` at ``r = 0``). The overdamped case is formed
+    from ``e^{(s +- r) t}`` (both exponents <= 0 for a1, a2 >= 0: no overflow at any age).
     """
     st: float = -0.5 * a2
     disc: float = st * st - a1
@@ -666,17 +676,19 @@ def _damped_transition(a1: float, a2: float, t_s: float) -> tuple:
     r: float
     if disc > 1e-12:
         r = math.sqrt(disc)
-        c = math.cosh(r * t_s)
-        n = math.sinh(r * t_s) / r
+        e_fast: float = math.exp((st - r) * t_s)
+        e_slow: float = math.exp((st + r) * t_s)
+        c = 0.5 * (e_slow + e_fast)
+        n = 0.5 * (e_slow - e_fast) / r
     elif disc < -1e-12:
         r = math.sqrt(-disc)
-        c = math.cos(r * t_s)
-        n = math.sin(r * t_s) / r
+        e: float = math.exp(st * t_s)
+        c = e * math.cos(r * t_s)
+        n = e * math.sin(r * t_s) / r
     else:
-        c = 1.0
-        n = t_s
-    e: float = math.exp(st * t_s)
-    return (e * (c - n * st), e * n, -e * n * a1, e * (c - n * (a2 + st)))
+        c = math.exp(st * t_s)
+        n = t_s * c
+    return (c - n * st, n, -n * a1, c - n * (a2 + st))
 
 
 @cython.ccall
@@ -801,7 +813,9 @@ def make_controller(
         cdob_cutoff_rad_s=cdob_cutoff_rad_s,
         contact_gains=contact,
         local_gains=pd_gains(J_nom, local_omega_n_rad_s, 1.0),
-        follow_gains=pd_gains(J_nom, follow_omega_n_rad_s, 1.0),
+        follow_gains=pd_gains(
+            J_nom, follow_omega_n_rad_s if method in FOLLOWING_METHODS else 0.0, 1.0
+        ),
         wave_b=(wave_impedance_scale * contact.kd[0], wave_impedance_scale * contact.kd[1]),
         wave_pole=math.exp(-2.0 * math.pi * wave_filter_hz * dt_s),
         wave_matched=wave_matched,
