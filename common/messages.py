@@ -126,8 +126,9 @@ COMMAND_FLAG_WAVE = 1 << 2
 #: ``Command.flags`` bit 3: the slave runs the TDPA port (passivity observer and controller).
 COMMAND_FLAG_TDPA = 1 << 3
 #: ``Command.flags`` bit 4: ``q_ref_rad``, ``dq_ref_rad_s`` are the method's estimate of the
-#: slave's state when the command applies (its gains are 0): the slave tracks it only while
-#: it re-engages after a gap.
+#: slave's state when the command applies: the slave follows it with the command's gains
+#: (the predictors' follower, zero for the paper's slave) and returns to it when it
+#: re-engages after a gap.
 COMMAND_FLAG_STATE_REF = 1 << 4
 #: ``Feedback.flags`` bit 0: the slave's watchdog holds (commands too old).
 FEEDBACK_FLAG_WATCHDOG_HOLD = 1 << 0
