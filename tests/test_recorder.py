@@ -326,6 +326,9 @@ def interrupt_self():
 
 
 def test_install_shutdown_signals_in_process():
+    """The handlers route both signals to the callback, then restore what was there before
+    (not Python's defaults: a process started in the background inherits SIGINT ignored)."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     calls = []
     restore = install_shutdown_signals(lambda: calls.append(1))
     try:
@@ -336,8 +339,7 @@ def test_install_shutdown_signals_in_process():
             interrupt_self()
     finally:
         restore()
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert {s: signal.getsignal(s) for s in before} == before
 
 
 # -- real processes -------------------------------------------------------------------
