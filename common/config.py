@@ -156,10 +156,9 @@ class SensorsConfig:
                 f"{self.compute_delay_periods}"
             )
 
-    @property
-    def noisy(self) -> bool:
-        """Whether the sensors add noise-like errors (quantization, force noise)."""
-        return self.encoder_cpr > 0 or self.force_noise_std_n > 0.0
+    def noisy(self, robot: str) -> bool:
+        """Whether the sensors on ``robot`` add noise-like errors (quantization, force noise)."""
+        return self.step_rad(robot) > 0.0 or self.force_noise_std_n > 0.0
 
     def step_rad(self, robot: str) -> float:
         """The encoders' resolution on ``robot``, 2 pi / counts (0: exact angles). [rad]"""

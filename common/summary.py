@@ -169,7 +169,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
         hold_start_s=hold_start_s(result.reference),
         network_delay_s=network["m2s"],
         resolution_rad=result.config.sensors.step_rad(result.config.run.robot),
-        noisy=result.config.sensors.noisy,
+        noisy=result.config.sensors.noisy(result.config.run.robot),
     )
     cfg = result.config
     specs = {"m2s": format_spec(result.profiles[0]), "s2m": format_spec(result.profiles[1])}

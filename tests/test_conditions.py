@@ -44,6 +44,9 @@ def test_realistic_condition_values_and_name():
     # the geared SCARA's joints read finer than the direct-drive pantograph's
     assert s.step_rad("pantograph") == pytest.approx(STEP)
     assert s.step_rad("scara") < s.step_rad("pantograph") / 10
+    only_scara = load_config(None, ["sensors.scara_encoder_cpr=204800"]).sensors
+    assert only_scara.noisy("scara")
+    assert not only_scara.noisy("pantograph")
     assert sensor_params(load_config(None, condition="realistic", robot="scara")).step_rad == (
         s.step_rad("scara")
     )

@@ -298,7 +298,7 @@ def build_summary(logs: Sequence[LogFile], acc: dict[str, Any]) -> dict[str, Any
         resolution_rad=(
             config.sensors.step_rad(config.run.robot) if config is not None else 0.0
         ),
-        noisy=config.sensors.noisy if config is not None else False,
+        noisy=config.sensors.noisy(config.run.robot) if config is not None else False,
     )  # fmt: skip
     summary = assemble(
         tracking, playout=playout, force=force, config=config, finished=finished,
