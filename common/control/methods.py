@@ -64,7 +64,7 @@ class Method:
 
 # fmt: off
 REGISTRY: tuple[Method, ...] = (
-    Method("smo", "PD on the sliding-mode predictor observer (the paper)"),
+    Method("smo", "PD on the sliding-mode predictor observer (the paper's law), slave follows"),
     Method("smo-dc", "smo with drift correction from the measured round trip"),
     Method("pd", "PD on the delayed feedback, no compensation (the baseline)"),
     Method("plike", "P-like with damping injection (Nuno et al. 2009)"),
