@@ -18,8 +18,10 @@ from common.model.devices import (
     encoder_angle,
     velocity_gain,
 )
+from common.sim import run
 from common.station.build import device_robot, sensor_noise, sensor_params
-from plumbing.files import load_condition, load_config
+from common.summary import summarize
+from plumbing.files import load_condition, load_config, load_profiles
 from tools.sim import main as sim_main
 
 STEP = 2.0 * math.pi / 10752
@@ -191,10 +193,6 @@ def test_stations_take_a_condition(station):
 
 
 def _realistic(method: str, *sets: str) -> dict:
-    from common.sim import run  # noqa: PLC0415
-    from common.summary import summarize  # noqa: PLC0415
-    from plumbing.files import load_profiles  # noqa: PLC0415
-
     config = load_config(None, list(sets), condition="realistic", method=method)
     m2s, s2m = load_profiles("gaussian:0.5,0.025")
     return summarize(run(config, m2s, s2m))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.config import Config, resolve
-from common.control.controllers import ControlInput, make_controller
+from common.control.controllers import ControlInput, _damped_transition, make_controller
 from common.control.dob import dob_init, dob_params, dob_step
 from common.control.smo import sliding_variable, smo_init, smo_params, smo_step, zoh_coefficients
 from common.errors import UserError
@@ -416,16 +416,12 @@ def _expm(a: np.ndarray) -> np.ndarray:
 def test_damped_transition_is_the_matrix_exponential(a1, a2, t_s):
     """smo-dc's mismatch under the slave's follower PD: exp(A t) of e'' = -a1 e - a2 e' in
     every regime (critically, over- and underdamped, undamped)."""
-    from common.control.controllers import _damped_transition  # noqa: PLC0415
-
     want = _expm(np.array([[0.0, 1.0], [-a1, -a2]]) * t_s)
     got = np.array(_damped_transition(a1, a2, t_s)).reshape(2, 2)
     assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
 
 
 def test_damped_transition_stays_finite_at_any_age():
-    from common.control.controllers import _damped_transition  # noqa: PLC0415
-
     got = _damped_transition(100.0, 2000.0, 5.0)  # r t far past what cosh can hold
     assert all(math.isfinite(v) for v in got)
     assert got[0] == pytest.approx(math.exp(-100.0 / 2000.0 * 5.0), rel=1e-3)

@@ -111,6 +111,10 @@ class Gains(NamedTuple):
     kd: Pair  # [N m s/rad]
 
 
+#: A slave law without a position loop (the paper's slave).
+NO_GAINS = Gains(ZERO, ZERO)
+
+
 def pd_gains(J_nom: Pair, omega_n_rad_s: float, zeta: float) -> Gains:
     """Pole placement on the nominal inertia: Kp = J w^2, Kd = 2 zeta w J."""
     w = omega_n_rad_s
@@ -270,7 +274,7 @@ class Controller:
         self.cdob_zoh = tuple(zoh_coefficients(J_nom[i], b_nom[i], dt_s) for i in (0, 1))
         self.contact_gains = contact_gains if contact_gains is not None else gains
         self.local_gains = local_gains if local_gains is not None else gains
-        self.follow_gains = follow_gains if follow_gains is not None else Gains(ZERO, ZERO)
+        self.follow_gains = follow_gains if follow_gains is not None else NO_GAINS
         self.wave_b = wave_b
         self.wave_pole = wave_pole
         self.wave_matched = wave_matched
@@ -340,7 +344,7 @@ class Controller:
         the command it applied evolves on the nominal model (both receive the same torques
         from then on) under the slave's follower PD (``follow_gains``, which pulls it to
         zero): ``J e'' + (b + K_d) e' + K_p e = 0`` over the ``age_s`` from command
-        ``k_cmd`` to this one. Without the follower it evolves freely:
+        ``k_cmd`` to this one. Without the follower that is the free evolution
         ``dw = w0 e^{-a t}``, ``dp = p0 + w0 (1 - e^{-a t}) / a`` with ``a = b/J``.
         """
         p_out = [0.0, 0.0]
@@ -349,14 +353,6 @@ class Controller:
         for i in (0, 1):
             dp: float = p_d[i] - h[i]
             dw: float = w_d[i] - h[2 + i]
-            if fg.kp[i] == 0.0 and fg.kd[i] == 0.0:
-                a: float = self.b_nom[i] / self.J_nom[i]
-                at: float = a * age_s
-                decay: float = math.exp(-at)
-                reach: float = (1.0 - decay) / a if at > 1e-9 else age_s
-                p_out[i] = s.p_e[i] + dp + dw * reach
-                w_out[i] = s.w_e[i] + dw * decay
-                continue
             m = _damped_transition(
                 fg.kp[i] / self.J_nom[i], (self.b_nom[i] + fg.kd[i]) / self.J_nom[i], age_s
             )
@@ -433,7 +429,7 @@ class Controller:
         flags = FLAG_SLAVE_DOB | FLAG_STATE_REF
         q_ref, dq_ref = p_est, w_est
         # the prediction is in the slave's frame only once the first measurement aligned it
-        kp_s, kd_s = self.follow_gains if state.aligned else (ZERO, ZERO)
+        kp_s, kd_s = self.follow_gains if state.aligned else NO_GAINS
         if m == "smo-fr":
             # The operator's torque goes forward (the same nominal slave then moves as the
             # master does); the environment, estimated from the delayed feedback, acts on
@@ -654,7 +650,7 @@ class Controller:
             sent = (*sent, u)
         core = (core[0], core[1], core[2], u, core[4], core[5])
         # before the first measurement the estimate rests on the master's own start
-        fg = self.follow_gains if inp.fb_seq >= 0 else Gains(ZERO, ZERO)
+        fg = self.follow_gains if inp.fb_seq >= 0 else NO_GAINS
         return ControllerState(None, False, None, (core, anchor, sent), None), ControlOutput(
             u, p_est, w_est, fg.kp, fg.kd, FLAG_SLAVE_DOB | FLAG_STATE_REF, ZERO, p_est, w_est,
         )  # fmt: skip
